@@ -1,0 +1,306 @@
+import json
+import math
+import os
+import subprocess
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from envs.mamujoco import MaMuJoCo  # noqa: E402
+from macd_mamujoco import (  # noqa: E402
+    Args, Learner, Replay, TwoHot, branch_actions, categorical_kl, counterfactual_advantage, counterfactual_q,
+    imagine, kl_losses, lambda_return, ppo_actor_loss, symexp, symlog,
+)
+
+TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
+TINY_FLAGS = ["--total-timesteps", "240", "--max-episode-steps", "80", "--learning-starts", "80", "--model-epochs", "2",
+              "--model-batch-size", "4", "--seq-len", "8", "--imag-epochs", "1", "--imag-batch-size", "2",
+              "--imag-horizon", "4", "--ppo-epochs", "2", "--ppo-minibatch-size", "16", "--hidden-dim", "32",
+              "--deter-dim", "32", "--stoch-groups", "4", "--stoch-classes", "4", "--heads", "2", "--ff-dim", "64"]
+
+
+# --- math helpers --------------------------------------------------------------------------------------------
+def test_symlog_symexp_are_inverse():
+    x = torch.tensor([-1e4, -3.0, -0.5, 0.0, 0.5, 3.0, 1e4], dtype=torch.float64)
+    assert torch.allclose(symexp(symlog(x)), x)
+    assert symlog(torch.tensor(math.e - 1)).item() == pytest.approx(1.0)
+
+
+def test_twohot_matches_eq7_by_hand():
+    th = TwoHot(5, 2.0)  # bins -2, -1, 0, 1, 2 in symlog space
+    y = torch.tensor(math.expm1(0.25))  # symlog(y) = 0.25, between b_2 = 0 and b_3 = 1
+    assert torch.allclose(th.encode(y), torch.tensor([0.0, 0.0, 0.75, 0.25, 0.0]))
+    y = torch.tensor(-math.expm1(1.5))  # symlog(y) = -1.5, between b_0 = -2 and b_1 = -1
+    assert torch.allclose(th.encode(y), torch.tensor([0.5, 0.5, 0.0, 0.0, 0.0]))
+
+
+def test_twohot_round_trip_and_expected_value_decode():
+    th = TwoHot(255, 20.0)
+    y = torch.tensor([-500.0, -2.5, 0.0, 0.3, 7.0, 1234.0])
+    target = th.encode(y)
+    assert torch.allclose(target.sum(-1), torch.ones(6))
+    assert ((target > 0).sum(-1) <= 2).all()
+    assert torch.allclose(th.decode(target.log()), y, rtol=1e-4, atol=1e-4)  # softmax(log p) = p
+    # expected-value decode: symexp of the probability-weighted bins, by hand for two bins of weight 1/2
+    logits = torch.full((255,), -1e9)
+    logits[[127, 128]] = 0.0
+    assert th.decode(logits).item() == pytest.approx(math.expm1(20.0 / 254), rel=1e-5)
+
+
+def test_kl_and_free_bits_with_stop_gradients():
+    p = torch.tensor([[[0.5, 0.5]]]).log()
+    q = torch.tensor([[[0.9, 0.1]]]).log()
+    by_hand = 0.5 * math.log(0.5 / 0.9) + 0.5 * math.log(0.5 / 0.1)
+    assert categorical_kl(p, q).item() == pytest.approx(by_hand, rel=1e-6)
+    assert categorical_kl(p, p).item() == pytest.approx(0.0, abs=1e-7)
+    post, prior = p.clone().requires_grad_(), q.clone().requires_grad_()
+    dyn, rep = kl_losses(post, prior, free_nats=0.1)
+    assert dyn.item() == pytest.approx(by_hand) and rep.item() == pytest.approx(by_hand)
+    dyn.sum().backward()
+    assert post.grad is None and prior.grad.abs().sum() > 0  # L_dyn trains the prior only
+    post, prior = p.clone().requires_grad_(), q.clone().requires_grad_()
+    kl_losses(post, prior, free_nats=0.1)[1].sum().backward()
+    assert prior.grad is None and post.grad.abs().sum() > 0  # L_rep trains the posterior only
+    dyn, rep = kl_losses(p, q, free_nats=1.0)  # KL = 0.51 nats < 1 free nat
+    assert dyn.item() == 1.0 and rep.item() == 1.0
+
+
+def test_lambda_return_by_hand():
+    r = torch.tensor([1.0, 2.0, 3.0])
+    disc = torch.tensor([0.9, 0.45, 0.9])  # gamma = 0.9 and a continuation of 0.5 at step 2
+    v = torch.tensor([10.0, 20.0, 30.0])  # V(x_1), V(x_2), V(x_3)
+    g1 = lambda_return(r, disc, v, 1.0)  # Eq. 8: sum of discounted rewards to the horizon, then V(x_H)
+    assert g1[0].item() == pytest.approx(1 + 0.9 * 2 + 0.9 * 0.45 * 3 + 0.9 * 0.45 * 0.9 * 30)
+    assert g1[2].item() == pytest.approx(3 + 0.9 * 30)
+    g0 = lambda_return(r, disc, v, 0.0)  # one-step TD targets
+    assert torch.allclose(g0, torch.tensor([1 + 0.9 * 10, 2 + 0.45 * 20, 3 + 0.9 * 30]))
+
+
+# --- shapes through the model ----------------------------------------------------------------------------------
+def fill_replay(env, steps, seed=0):
+    rng = np.random.default_rng(seed)
+    rep = Replay(steps + 100, env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
+    zero = np.zeros((env.n_agents, env.act_dim), np.float32)
+    obs, state = env.reset(seed=seed)
+    rep.add(obs=obs, state=state, prev_act=zero, reward=0.0, cont=1.0, first=1.0)
+    for _ in range(steps):
+        a = (rng.uniform(env.act_low, env.act_high) * env.act_mask).astype(np.float32)
+        obs, state, r, term, trunc = env.step(a)
+        rep.add(obs=obs, state=state, prev_act=a, reward=r, cont=float(not term), first=0.0)
+        if term or trunc:
+            obs, state = env.reset()
+            rep.add(obs=obs, state=state, prev_act=zero, reward=0.0, cont=1.0, first=1.0)
+    return rep
+
+
+@pytest.mark.parametrize("scenario,conf,obsk,obs_dims,act_dims", [
+    ("HalfCheetah", "2x3", 0, [11, 11], [3, 3]),
+    ("Hopper", "3x1", 1, [8, 9, 8], [1, 1, 1]),  # unequal observations
+    ("Humanoid", "9|8", 0, [236, 167], [9, 8]),  # unequal actions
+])
+def test_shapes_through_world_model(scenario, conf, obsk, obs_dims, act_dims):
+    env = MaMuJoCo(scenario, conf, obsk, max_episode_steps=20)
+    assert env.obs_mask.sum(1).tolist() == obs_dims and env.act_mask.sum(1).tolist() == act_dims
+    torch.manual_seed(0)
+    args = Args(**TINY)
+    learner = Learner(args, env, torch.device("cpu"))
+    N, T, B = env.n_agents, 6, 3
+    batch = fill_replay(env, 30).sample(np.random.default_rng(0), B, T, "cpu")
+    assert batch["obs"].shape == (T, B, N, max(obs_dims)) and batch["prev_act"].shape == (T, B, N, max(act_dims))
+    total, losses = learner.wm.loss(batch, args)
+    assert total.ndim == 0 and torch.isfinite(total)
+    h, z, prior, post = learner.wm.observe(batch["obs"], batch["prev_act"], batch["first"])
+    assert h.shape == (T, B, N, 32) and z.shape == (T, B, N, 16) and post.shape == (T, B, N, 4, 4)
+    traj = imagine(learner.wm, learner.actor, h[-1], z[-1], horizon=4)
+    assert traj["h"].shape == (5, B, N, 32) and traj["a"].shape == (4, B, N, max(act_dims))
+    assert traj["reward"].shape == (4, B) and traj["logp"].shape == (4, B, N)
+    pad = torch.as_tensor(env.act_mask) == 0  # padded action entries stay zero, inside the bounds otherwise
+    assert (traj["a"][..., pad] == 0).all()
+    assert (traj["a"].abs() <= torch.as_tensor(env.act_high) + 1e-6).all()
+    q = counterfactual_q(learner.wm, learner.actor, learner.critic, traj["h"][0], traj["z"][0], traj["a"][0], 3, 0.99)
+    assert q.shape == (B, N + 1) and counterfactual_advantage(q).shape == (B, N)
+
+
+def test_padded_action_entries_do_not_enter_log_prob():
+    env = MaMuJoCo("Humanoid", "9|8", 0, max_episode_steps=5)
+    learner = Learner(Args(**TINY), env, torch.device("cpu"))
+    x = torch.randn(4, 2, learner.wm.x_dim)
+    u = torch.randn(4, 2, 9)
+    logp, ent = learner.actor.log_prob_entropy(x, u)
+    u2 = u.clone()
+    u2[:, 1, 8] = 100.0  # agent 1 has 8 actions: entry 8 is padding
+    logp2, _ = learner.actor.log_prob_entropy(x, u2)
+    assert torch.equal(logp, logp2)
+    u2[:, 0, 8] = 100.0  # a real entry of agent 0
+    assert not torch.equal(learner.actor.log_prob_entropy(x, u2)[0][:, 0], logp[:, 0])
+
+
+# --- Eq. 9 on hand-built models --------------------------------------------------------------------------------
+class HandWorld:
+    """h_{i,t} holds agent i's last action; the reward after each transition is 2 * (agent 0's action) + 1; the
+    continuation is `cont`. Agent 1's action changes nothing."""
+    groups, classes = 1, 2
+
+    def __init__(self, cont=1.0):
+        self.cont = cont
+
+    def img_step(self, h, z, a, uniform=None):
+        return a[..., :1].clone(), z
+
+    def reward_cont(self, h, z):
+        return 2 * h[:, 0, 0] + 1, torch.full_like(h[:, 0, 0], self.cont)
+
+
+class HandActor:
+    """Every agent always takes 0.5."""
+
+    def sample(self, x, noise=None):
+        a = torch.full((*x.shape[:-1], 1), 0.5)
+        return a, a, torch.zeros(x.shape[:-1])
+
+
+class HandCritic:
+    def __init__(self, fn):
+        self.fn = fn
+
+    def value(self, h, z):
+        return self.fn(h)
+
+
+@pytest.mark.parametrize("cont", [1.0, 0.8])
+@pytest.mark.parametrize("hc", [1, 3, 8])
+def test_counterfactual_advantage_on_hand_built_model(hc, cont):
+    gamma, a0 = 0.9, torch.tensor([0.3, -0.7])
+    a = torch.stack([a0, torch.tensor([0.9, 0.1])], 1)[..., None]  # (B=2, N=2, A=1): agents 0 and 1
+    h, z = torch.zeros(2, 2, 1), torch.zeros(2, 2, 1)
+    q = counterfactual_q(HandWorld(cont), HandActor(), HandCritic(lambda h: torch.full_like(h[:, 0, 0], 10.0)), h, z,
+                         a, hc, gamma)
+    adv = counterfactual_advantage(q)
+    # factual branch by hand: r_1 = 2 a0 + 1, then r = 2 * 0.5 + 1 = 2 from the policy, then gamma^Hc c^Hc V = 10
+    d = gamma * cont
+    by_hand = (2 * a0 + 1) + sum(d ** k * 2 for k in range(1, hc)) + d ** hc * 10
+    assert torch.allclose(q[:, 0], by_hand)
+    assert torch.allclose(adv[:, 0], 2 * a0)  # Q(a) - Q({d, a_-0}): only r_1 differs, by 2 (a0 - 0)
+    assert torch.equal(adv[:, 1], torch.zeros(2))  # agent 1 changes nothing: exactly zero
+
+
+def test_counterfactual_horizon_zero_is_critic_only():
+    a = torch.tensor([[[0.4], [0.9]]])
+    h = z = torch.zeros(1, 2, 1)
+    q = counterfactual_q(HandWorld(), HandActor(), HandCritic(lambda h: 3 * h[:, 0, 0]), h, z, a, 0, 0.9)
+    # no reward term: Q = V(x'_1), and V reads agent 0's first action only
+    assert torch.allclose(q, torch.tensor([[1.2, 0.0, 1.2]]))
+    assert torch.equal(counterfactual_advantage(q), torch.tensor([[1.2, 0.0]]))
+
+
+def test_branch_actions_replace_one_agent_by_default():
+    a = torch.arange(6.0).view(1, 3, 2) + 1
+    b = branch_actions(a, 0.0)
+    assert torch.equal(b[0, 0], a[0])
+    for i in range(3):
+        expected = a[0].clone()
+        expected[i] = 0
+        assert torch.equal(b[0, i + 1], expected)
+
+
+def test_shared_random_numbers_make_irrelevant_actions_exactly_zero():
+    """A real (random) world model whose communication block ignores actions: with the branches of a start state
+    sharing latent samples and action noise, every counterfactual advantage is exactly 0, though Q is stochastic."""
+    env = MaMuJoCo("HalfCheetah", "2x3", 0, max_episode_steps=5)
+    torch.manual_seed(0)
+    args = Args(**TINY)
+    learner = Learner(args, env, torch.device("cpu"))
+    S = args.stoch_groups * args.stoch_classes
+    with torch.no_grad():
+        learner.wm.comm.embed[0].weight[:, S:S + env.act_dim] = 0  # the actions' columns of g's input layer
+    h = torch.randn(16, 2, args.deter_dim)
+    z = learner.wm.sample(learner.wm.logits(torch.randn(16, 2, S)))
+    a = torch.rand(16, 2, 3) * 2 - 1
+    q1 = counterfactual_q(learner.wm, learner.actor, learner.critic, h, z, a, 4, 0.99)
+    q2 = counterfactual_q(learner.wm, learner.actor, learner.critic, h, z, a, 4, 0.99)
+    assert not torch.allclose(q1, q2)  # the rollouts are random ...
+    assert torch.equal(counterfactual_advantage(q1), torch.zeros(16, 2))  # ... but shared across branches
+
+
+# --- Eq. 12 ----------------------------------------------------------------------------------------------------
+def test_ppo_loss_one_ratio_per_agent_and_clipping():
+    logp_old = torch.zeros(1, 3)
+    logp_new = torch.log(torch.tensor([[1.5, 0.5, 1.1]])).requires_grad_()
+    adv = torch.tensor([[1.0, -2.0, 1.0]])
+    loss, ratio = ppo_actor_loss(logp_new, logp_old, adv, clip_coef=0.2)
+    assert torch.allclose(ratio, torch.tensor([[1.5, 0.5, 1.1]]))
+    # agent 0: min(1.5, 1.2) * 1 = 1.2; agent 1: min(0.5 * -2, 0.8 * -2) = -1.6; agent 2: 1.1 * 1 unclipped
+    assert loss.item() == pytest.approx(-(1.2 - 1.6 + 1.1))
+    loss.backward()
+    # clipped agents get no gradient; the unclipped one gets -A * rho = -1.1 (d rho / d logp = rho)
+    assert torch.allclose(logp_new.grad, torch.tensor([[0.0, 0.0, -1.1]]))
+    # the product of ratios (vanilla MAPPO) would give 1.5 * 0.5 * 1.1 = 0.825 for everyone: not what Eq. 12 does
+    assert not torch.allclose(ratio, torch.full((1, 3), 0.825))
+
+
+# --- learning: the world model learns the team reward of real HalfCheetah data --------------------------------
+def test_world_model_learns_reward_of_real_halfcheetah_data():
+    env = MaMuJoCo("HalfCheetah", "2x3", 0, max_episode_steps=100)
+    torch.manual_seed(0)
+    train, test = fill_replay(env, 3000, seed=0), fill_replay(env, 1000, seed=1)
+    args = Args(hidden_dim=64, deter_dim=64, stoch_groups=8, stoch_classes=8, heads=2, ff_dim=128, comm_layers=1,
+                model_lr=1e-3, model_batch_size=16, seq_len=16, model_epochs=400)
+    learner = Learner(args, env, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+
+    def reward_mse():
+        batch = test.sample(np.random.default_rng(1), 64, 16, "cpu")
+        with torch.no_grad():
+            h, z = learner.wm.observe(batch["obs"], batch["prev_act"], batch["first"])[:2]
+            pred = learner.wm.reward_cont(h, z)[0]
+        real = batch["reward"][1:]  # the first step of a sequence has no history to predict from
+        return (pred[1:] - real).pow(2).mean().item(), real.var().item()
+
+    before, constant = reward_mse()
+    learner.train_model(train, rng)
+    after, _ = reward_mse()
+    assert after < 0.3 * constant, (before, after, constant)
+
+
+# --- the script as a user runs it ------------------------------------------------------------------------------
+def run_script(tmp_path, *flags):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "macd_mamujoco.py"), "--runs-dir", str(tmp_path),
+                           *flags], capture_output=True, text=True, cwd=ROOT, timeout=600)
+
+
+@pytest.mark.parametrize("extra", [["--cf-horizon", "2"], ["--cf-horizon", "0"]])
+def test_smoke_run_writes_metrics(tmp_path, extra):
+    out = run_script(tmp_path, *TINY_FLAGS, *extra)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (run_dir,) = tmp_path.iterdir()
+    assert json.loads((run_dir / "args.json").read_text())["cf_horizon"] == int(extra[1])
+    assert "macd_mamujoco.py" in (run_dir / "command.txt").read_text()
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    episodes = [r for r in rows if "charts/episodic_return" in r]
+    updates = [r for r in rows if "losses/model" in r]
+    assert [r["global_step"] for r in episodes] == [80, 160, 240]
+    assert len(updates) == 3
+    for key in ["losses/model_pred_state", "losses/model_pred_reward", "losses/model_pred_cont", "losses/model_dyn",
+                "losses/model_rep", "losses/actor", "losses/critic", "credit/abs_adv_agent0", "credit/abs_adv_agent1",
+                "time/model_s", "time/imagination_s", "time/counterfactual_s", "time/ppo_s"]:
+        assert all(math.isfinite(r[key]) for r in updates), key
+    assert "charts/SPS" in episodes[0]
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--scenario", "Cheetah"], "unknown --scenario 'Cheetah'; choose from HalfCheetah, Ant"),
+    (["--agent-conf", "3x2"], "--agent-conf '3x2' is not one of HalfCheetah's: 2x3, 6x1"),
+    (["--cf-horizon", "-1"], "--cf-horizon must be >= 0"),
+    (["--imag-batch-size", "0"], "--imag-batch-size must be > 0"),
+])
+def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
+    out = run_script(tmp_path, *flags)
+    assert out.returncode != 0
+    assert message in out.stderr and "Traceback" not in out.stderr
+    assert list(tmp_path.iterdir()) == []
