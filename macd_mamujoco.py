@@ -48,6 +48,10 @@ class Args:
     """episode length limit (MuJoCo v5 default)"""
     total_timesteps: int = 100_000
     """environment steps of the whole run"""
+    eval_interval: int = 10_000
+    """evaluate the greedy policy in a separate environment every this many env steps (0: never)"""
+    eval_episodes: int = 5
+    """episodes per evaluation"""
 
     # --- Algorithm 1 schedule (authors' MaMuJoCo config, REFERENCE.md section 2) ---
     learning_starts: int = 1000
@@ -125,7 +129,7 @@ class Args:
     comm_layers: int = 3
     """Transformer layers of the communication block g (authors' code)"""
     pred_layers: int = 1
-    """Transformer layers of the centralized predictors"""
+    """Transformer layers of the centralized predictors (the paper gives no depth; one, like the authors' critic)"""
     critic_layers: int = 1
     """Transformer layers of the critic (authors' code: one attention layer)"""
     heads: int = 8
@@ -144,7 +148,8 @@ def check_args(args: Args) -> None:
     positive = ["total_timesteps", "max_episode_steps", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
                 "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups", "stoch_classes",
                 "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers"]
-    non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers"]
+    non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
+                    "eval_interval", "eval_episodes"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -512,7 +517,7 @@ class Replay:
 # Algorithm 1, one training iteration: model learning phase, then policy learning phase
 # ---------------------------------------------------------------------------------------------------------------
 class Learner:
-    def __init__(self, args: Args, env: MaMuJoCo, device):
+    def __init__(self, args: Args, env, device):
         self.args, self.device = args, device
         N, A = env.n_agents, env.act_dim
         self.wm = WorldModel(args, N, env.obs_dim, A, env.state_dim).to(device)
@@ -525,6 +530,7 @@ class Learner:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=args.critic_lr)
         self.ent_coef = args.ent_coef
+        self.default_action = 0.0  # d of Eq. 9: the zero vector (Sec. 3.2)
 
     def step(self, opt, params, loss):
         opt.zero_grad(set_to_none=True)
@@ -562,7 +568,7 @@ class Learner:
         """Algorithm 1 line 17: Eq. 9 for every imagined state with the up-to-date policy, in chunks of start states."""
         chunks = zip(*(d[k].split(self.args.cf_batch_size) for k in ("h", "z", "a")))
         q = torch.cat([counterfactual_q(self.wm, self.actor, self.slow_critic, h, z, a, self.args.cf_horizon,
-                                        self.args.gamma) for h, z, a in chunks])
+                                        self.args.gamma, self.default_action) for h, z, a in chunks])
         return counterfactual_advantage(q).clone()
 
     def ppo_update(self, d, adv, mb):
@@ -603,6 +609,35 @@ class Learner:
         return logs
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# Acting in the real environment (decentralized execution) and evaluation
+# ---------------------------------------------------------------------------------------------------------------
+@torch.inference_mode()
+def policy_step(wm: WorldModel, actor: Actor, h, z, obs, prev_act, first: float, greedy: bool = False):
+    """Posterior filter on the new observation o_t, then a_{i,t} ~ pi_i(. | x_{i,t}) (the mean when greedy)."""
+    device = h.device
+    h, z = wm.obs_step(h, z, torch.as_tensor(prev_act, device=device)[None],
+                       wm.embed(torch.as_tensor(obs, device=device)[None]), torch.tensor([first], device=device))[:2]
+    x = torch.cat([h, z], -1)
+    action = actor.greedy(x) if greedy else actor.sample(x)[0]
+    return h, z, action[0].cpu().numpy()
+
+
+def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device):
+    """Mean team return of the greedy joint policy over `episodes` episodes of a separate environment."""
+    returns = []
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        h, z = wm.initial(1, device)
+        prev_act, first, done, ep_return = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0, False, 0.0
+        while not done:
+            h, z, prev_act = policy_step(wm, actor, h, z, obs, prev_act, first, greedy=True)
+            obs, _, reward, terminated, truncated = env.step(prev_act)
+            first, done, ep_return = 0.0, terminated or truncated, ep_return + reward
+        returns.append(ep_return)
+    return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_return_std": float(np.std(returns))}
+
+
 @contextmanager
 def timed(totals: dict, name: str):
     """Adds the seconds spent inside the block to totals[name]."""
@@ -622,6 +657,7 @@ if __name__ == "__main__":
     try:
         check_args(args)
         env = MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
+        eval_env = MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
     except ValueError as e:
         sys.exit(f"error: {e}")
     run_name = f"{args.scenario}_{args.agent_conf}__{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -660,16 +696,13 @@ if __name__ == "__main__":
     progress = tqdm(total=args.total_timesteps, unit="step", dynamic_ncols=True, mininterval=1.0)
     start_time, ep_return, ep_len = time.time(), 0.0, 0
     obs, state = env.reset(seed=args.seed)
+    eval_env.reset(seed=args.seed + 10_000)
     prev_act = np.zeros((env.n_agents, env.act_dim), np.float32)
     replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0)
     h, z = wm.initial(1, device)
     first = 1.0
     for global_step in range(1, args.total_timesteps + 1):
-        with torch.inference_mode():  # posterior filter, then a_t ~ pi(. | x_t) (decentralized execution)
-            o = torch.as_tensor(obs, device=device)[None]
-            h, z = wm.obs_step(h, z, torch.as_tensor(prev_act, device=device)[None], wm.embed(o),
-                               torch.tensor([first], device=device))[:2]
-            action = actor.sample(torch.cat([h, z], -1))[0][0].cpu().numpy()
+        h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first)
         if global_step <= args.learning_starts:
             action = rng.uniform(env.act_low, env.act_high).astype(np.float32) * env.act_mask
         obs, state, reward, terminated, truncated = env.step(action)
@@ -692,8 +725,11 @@ if __name__ == "__main__":
                 policy_logs = learner.train_policy(replay, rng, times)
                 log(global_step, mean_logs(model_logs) | mean_logs(policy_logs)
                     | {f"time/{k}_s": v for k, v in times.items()} | {"charts/ent_coef": learner.ent_coef})
+        if args.eval_interval and global_step % args.eval_interval == 0:
+            log(global_step, evaluate(eval_env, wm, actor, args.eval_episodes, device))
     progress.close()
     env.close()
+    eval_env.close()
     metrics_file.close()
     if args.track:
         wandb.finish()

@@ -19,7 +19,7 @@ from macd_mamujoco import (  # noqa: E402
 )
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
-TINY_FLAGS = ["--total-timesteps", "240", "--max-episode-steps", "80", "--learning-starts", "80", "--model-epochs", "2",
+TINY_FLAGS = ["--total-timesteps", "240", "--eval-interval", "120", "--eval-episodes", "1", "--max-episode-steps", "80", "--learning-starts", "80", "--model-epochs", "2",
               "--model-batch-size", "4", "--seq-len", "8", "--imag-epochs", "1", "--imag-batch-size", "2",
               "--imag-horizon", "4", "--ppo-epochs", "2", "--ppo-minibatch-size", "16", "--hidden-dim", "32",
               "--deter-dim", "32", "--stoch-groups", "4", "--stoch-classes", "4", "--heads", "2", "--ff-dim", "64"]
@@ -291,6 +291,8 @@ def test_smoke_run_writes_metrics(tmp_path, extra):
                 "time/model_s", "time/imagination_s", "time/counterfactual_s", "time/ppo_s"]:
         assert all(math.isfinite(r[key]) for r in updates), key
     assert "charts/SPS" in episodes[0]
+    evals = [r for r in rows if "eval/episodic_return" in r]
+    assert [r["global_step"] for r in evals] == [120, 240] and all(math.isfinite(r["eval/episodic_return"]) for r in evals)
 
 
 @pytest.mark.parametrize("flags,message", [

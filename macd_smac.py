@@ -1,0 +1,761 @@
+# MACD (Chai et al., AAMAS 2024) for discrete actions on SMAC maps (SMAX or StarCraft II); README.md, "macd_smac.py".
+import json
+import os
+import random
+import shlex
+import sys
+import time
+from contextlib import contextmanager
+from collections import deque
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+from envs.smac import check_env_args, make_env
+
+
+@dataclass
+class Args:
+    # --- common ---
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment (first part of the run name)"""
+    seed: int = 1
+    """seed of Python, numpy, torch and the environment"""
+    torch_deterministic: bool = True
+    """use torch's deterministic algorithms"""
+    cuda: bool = False
+    """train on a CUDA GPU (CPU by default)"""
+    track: bool = False
+    """log to Weights & Biases (wandb is imported only then; WANDB_MODE=offline works without network)"""
+    wandb_project_name: str = "macd"
+    """the wandb project"""
+    wandb_entity: str | None = None
+    """the wandb entity (team)"""
+    runs_dir: str = "runs"
+    """the folder under which runs/<run_name>/ is written"""
+
+    # --- environment ---
+    map_name: str = "2s3z"
+    """SMAC map (Table 1: 2s3z, 3s_vs_4z, MMM, 3s5z, 3s_vs_5z, 5m_vs_6m; MMM needs --backend sc2)"""
+    backend: Literal["smax", "sc2"] = "smax"
+    """smax: JaxMARL's SMAX with its heuristic enemy; sc2: StarCraft II through oxwhirl's SMAC, difficulty 7"""
+    total_timesteps: int | None = None
+    """environment steps of the whole run; default: the map's budget in Table 1, else 200000"""
+    eval_interval: int = 10_000
+    """evaluate the greedy policy in a separate environment every this many env steps (0: never)"""
+    eval_episodes: int = 32
+    """episodes per evaluation (32, as is usual on SMAC)"""
+    win_rate_window: int = 32
+    """training win rate over the last this many episodes"""
+    default_action: Literal["zero", "noop"] = "zero"
+    """d of Eq. 9: the zero vector (Sec. 3.2) or the one-hot of the map's stop / no-op action"""
+
+    # --- Algorithm 1 schedule (authors' SMAC config, MAMBA's tuned one, REFERENCE.md section 2) ---
+    learning_starts: int = 500
+    """env steps of uniform random actions before learning (authors' code); Dreamer-style prefill"""
+    buffer_size: int = 250_000
+    """replay capacity M_env in env steps (authors' code)"""
+    model_epochs: int = 60
+    """world-model updates after each episode (Algorithm 1 line 6; authors' code)"""
+    model_batch_size: int = 40
+    """sequences per world-model update (authors' code)"""
+    seq_len: int = 20
+    """length of replayed sequences, for the model and imagination starts (authors' code)"""
+    imag_epochs: int = 4
+    """imagination epochs after each episode (Algorithm 1 line 12; authors' code)"""
+    imag_batch_size: int = 40
+    """replayed sequences per imagination epoch: imag_batch_size x seq_len start states (authors' code)"""
+    imag_horizon: int = 15
+    """imagination horizon H (Eq. 8; authors' code)"""
+    ppo_epochs: int = 5
+    """PPO epochs per imagination epoch, each with freshly computed Eq. 9 advantages (Algorithm 1 line 16)"""
+    ppo_minibatch_size: int = 2000
+    """imagined states per PPO minibatch (authors' continuous config; their SMAC config gives none)"""
+    cf_batch_size: int = 512
+    """start states per batched counterfactual rollout (x N+1 branches); bounds memory only"""
+    cf_horizon: int = 8
+    """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best; the authors' SMAC code uses 1). 0 = critic only: A_i = V(x'_1) - V(x'_1 with d
+    for agent i) after one imagined transition, no reward term"""
+
+    # --- losses and optimisation ---
+    gamma: float = 0.99
+    """discount (authors' code)"""
+    gae_lambda: float = 1.0
+    """lambda of the critic target; 1.0 is Eq. 8 (imagined rewards to the horizon plus gamma^H V); the authors'
+    code uses 0.95"""
+    beta_dyn: float = 0.5
+    """weight of L_dyn (Eq. 5)"""
+    beta_rep: float = 0.1
+    """weight of L_rep (Eq. 5)"""
+    free_nats: float = 1.0
+    """free bits of both KL terms, max(free_nats, KL) (DreamerV3)"""
+    unimix: float = 0.01
+    """uniform mixture of the latent and actor categoricals (DreamerV3)"""
+    model_lr: float = 2e-4
+    """world-model learning rate (authors' code)"""
+    actor_lr: float = 5e-4
+    """actor learning rate (authors' code)"""
+    critic_lr: float = 5e-4
+    """critic learning rate (authors' code)"""
+    max_grad_norm: float = 100.0
+    """gradient clipping of every network (authors' code)"""
+    clip_coef: float = 0.2
+    """PPO clip epsilon of Eq. 12 (authors' code)"""
+    ent_coef: float = 0.001
+    """initial entropy bonus (authors' code)"""
+    ent_decay: float = 0.99998
+    """entropy bonus multiplied by this after every actor update (authors' code)"""
+    critic_ema: float = 0.02
+    """fraction of the slow target critic moved towards the critic after each update (authors' code)"""
+
+    # --- network sizes (authors' MaMuJoCo config, as REFERENCE.md gives no SMAC sizes; DreamerV3 latents) ---
+    hidden_dim: int = 256
+    """width of every MLP, of the observation embedding and of the Transformer tokens"""
+    deter_dim: int = 256
+    """GRU state h_{i,t}"""
+    stoch_groups: int = 32
+    """categorical latents per agent"""
+    stoch_classes: int = 32
+    """classes of each categorical latent"""
+    mlp_layers: int = 2
+    """hidden layers of every MLP head"""
+    comm_layers: int = 3
+    """Transformer layers of the communication block g (authors' code)"""
+    pred_layers: int = 1
+    """Transformer layers of the centralized predictors (the paper gives no depth; one, like the authors' critic)"""
+    critic_layers: int = 1
+    """Transformer layers of the critic (authors' code: one attention layer)"""
+    heads: int = 8
+    """attention heads of every Transformer (authors' code)"""
+    ff_dim: int = 512
+    """feed-forward width of every Transformer layer (2 x hidden; torch's default 2048 is 2.6x slower, REFERENCE.md)"""
+    twohot_bins: int = 255
+    """twohot bins of the reward and critic heads (DreamerV3)"""
+    twohot_range: float = 20.0
+    """bins span [-range, range] in symlog space (DreamerV3)"""
+
+
+TABLE1_STEPS = {"2s3z": 50_000, "3s_vs_4z": 100_000, "MMM": 100_000, "3s5z": 200_000, "3s_vs_5z": 200_000,
+                "5m_vs_6m": 200_000}
+
+
+def check_args(args: Args) -> None:
+    """Raise ValueError, one line, for input that cannot run."""
+    check_env_args(args.map_name, args.backend)
+    if args.total_timesteps is None:
+        args.total_timesteps = TABLE1_STEPS.get(args.map_name, 200_000)
+    positive = ["total_timesteps", "win_rate_window", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
+                "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups", "stoch_classes",
+                "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers"]
+    non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
+                    "eval_interval", "eval_episodes"]
+    for name in positive:
+        if getattr(args, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in non_negative:
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.hidden_dim % args.heads:
+        raise ValueError(f"--hidden-dim {args.hidden_dim} must be divisible by --heads {args.heads}")
+    if args.seq_len > args.buffer_size:
+        raise ValueError(f"--seq-len {args.seq_len} exceeds --buffer-size {args.buffer_size}")
+    if not 0.0 <= args.gae_lambda <= 1.0 or not 0.0 < args.gamma <= 1.0:
+        raise ValueError("--gamma must be in (0, 1] and --gae-lambda in [0, 1]")
+    if args.cuda and not torch.cuda.is_available():
+        raise ValueError("--cuda given but torch sees no CUDA device; drop --cuda to train on the CPU")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Math helpers: symlog, twohot (Eq. 7), KL with free bits (Eq. 6), returns (Eq. 8)
+# ---------------------------------------------------------------------------------------------------------------
+def symlog(x):
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x):
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+class TwoHot(nn.Module):
+    """Eq. 7: a scalar y as weights on the two bins around symlog(y); decoded as symexp(softmax(l)^T b)."""
+
+    def __init__(self, bins: int, limit: float):
+        super().__init__()
+        self.register_buffer("bins", torch.linspace(-limit, limit, bins))
+
+    def encode(self, y):
+        y = symlog(y).clamp(self.bins[0], self.bins[-1])
+        k = (torch.bucketize(y, self.bins, right=True) - 1).clamp(0, len(self.bins) - 2)  # b_k <= y < b_{k+1}
+        lo, hi = self.bins[k], self.bins[k + 1]
+        w_hi = (y - lo) / (hi - lo)  # |b_k - y| / |b_{k+1} - b_k|
+        target = torch.zeros(*y.shape, len(self.bins), device=y.device)
+        target.scatter_(-1, k.unsqueeze(-1), (1 - w_hi).unsqueeze(-1))
+        target.scatter_add_(-1, (k + 1).unsqueeze(-1), w_hi.unsqueeze(-1))
+        return target
+
+    def decode(self, logits):
+        return symexp(torch.softmax(logits, -1) @ self.bins)
+
+    def loss(self, logits, y):
+        """-ln p(y | logits): cross-entropy against twohot(symlog(y))."""
+        return -(self.encode(y) * torch.log_softmax(logits, -1)).sum(-1)
+
+
+def categorical_kl(p_logits, q_logits):
+    """KL(p || q) of (..., groups, classes) categoricals, summed over the groups."""
+    p = torch.softmax(p_logits, -1)
+    return (p * (torch.log_softmax(p_logits, -1) - torch.log_softmax(q_logits, -1))).sum((-2, -1))
+
+
+def kl_losses(post, prior, free_nats: float):
+    """Eq. 6 with DreamerV3's free bits: L_dyn = max(free, KL[sg(q) || p]), L_rep = max(free, KL[q || sg(p)])."""
+    dyn = categorical_kl(post.detach(), prior).clamp(min=free_nats)
+    rep = categorical_kl(post, prior.detach()).clamp(min=free_nats)
+    return dyn, rep
+
+
+def lambda_return(rewards, discounts, values, lam):
+    """Targets G_t for t = 0..H-1 from rewards r_{t+1}, discounts gamma*c_{t+1} (H, ...) and values V(x_{t+1}) (H, ...).
+    lam = 1 gives Eq. 8, sum_k gamma^k r_{t+k+1} + gamma^{H-t} V(x_H), up to the end of the imagined trajectory."""
+    out, g = [], values[-1]
+    for t in reversed(range(len(rewards))):
+        g = rewards[t] + discounts[t] * ((1 - lam) * values[t] + lam * g)
+        out.append(g)
+    return torch.stack(out[::-1])
+
+
+def mlp(inp: int, out: int, hidden: int, layers: int, zero_out: bool = False) -> nn.Sequential:
+    """Linear -> LayerNorm -> SiLU per hidden layer (Sec. 3.1, 'Network structure'), then a linear output."""
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.LayerNorm(hidden), nn.SiLU()]
+        d = hidden
+    mods.append(nn.Linear(d, out))
+    if zero_out:  # DreamerV3: reward and critic outputs start at zero
+        nn.init.zeros_(mods[-1].weight)
+        nn.init.zeros_(mods[-1].bias)
+    return nn.Sequential(*mods)
+
+
+def with_agent_id(x):
+    """Append the agent-id one-hot to per-agent inputs (..., N, D): parameters are shared across agents."""
+    n = x.shape[-2]
+    eye = torch.eye(n, device=x.device, dtype=x.dtype).expand(*x.shape[:-2], n, n)
+    return torch.cat([x, eye], -1)
+
+
+class AgentTransformer(nn.Module):
+    """Transformer encoder over the N agent tokens (Sec. 3.1): (..., N, inp) -> (..., N, dim). No dropout: the
+    authors' 0.1 would make imagined rollouts differ between train and eval modes, and DreamerV3 uses none."""
+
+    def __init__(self, inp: int, n_agents: int, dim: int, layers: int, heads: int, ff: int):
+        super().__init__()
+        self.embed = nn.Sequential(nn.Linear(inp + n_agents, dim), nn.LayerNorm(dim), nn.SiLU())
+        layer = nn.TransformerEncoderLayer(dim, heads, ff, dropout=0.0, activation=F.silu, batch_first=True,
+                                           norm_first=True)
+        self.encoder = nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(dim), enable_nested_tensor=False)
+
+    def forward(self, x):
+        e = self.embed(with_agent_id(x))
+        return self.encoder(e.reshape(-1, *e.shape[-2:])).view_as(e)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# MA-RSSM (Sec. 3.1) and the centralized predictors (Fig. 1b)
+# ---------------------------------------------------------------------------------------------------------------
+class WorldModel(nn.Module):
+    """Shapes: (B, N, .) per step, (T, B, N, .) per sequence; x_{i,t} = [h_{i,t}, z_{i,t}] with z flattened."""
+
+    def __init__(self, args: Args, n_agents: int, obs_dim: int, act_dim: int, state_dim: int):
+        super().__init__()
+        H, S, C = args.hidden_dim, args.stoch_groups, args.stoch_classes
+        self.n_agents, self.deter_dim, self.groups, self.classes, self.unimix = n_agents, args.deter_dim, S, C, args.unimix
+        self.x_dim = args.deter_dim + S * C
+        self.encoder = mlp(obs_dim + n_agents, H, H, args.mlp_layers)  # per-agent embedding of o_{i,t}
+        self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim)
+        self.gru = nn.GRUCell(H, args.deter_dim)
+        self.prior_net = mlp(args.deter_dim, S * C, H, 1)
+        self.post_net = mlp(args.deter_dim + H, S * C, H, 1)
+        self.trunk = AgentTransformer(self.x_dim, n_agents, H, args.pred_layers, args.heads, args.ff_dim)
+        self.state_head = mlp(H, state_dim, H, args.mlp_layers)
+        self.reward_head = mlp(H, args.twohot_bins, H, args.mlp_layers, zero_out=True)
+        self.cont_head = mlp(H, 1, H, args.mlp_layers)
+        # available-action predictor (MAMBA's; the paper is silent): one Bernoulli per action and agent from x_{i,t}
+        self.avail_head = mlp(self.x_dim + n_agents, act_dim, H, args.mlp_layers)
+        self.twohot = TwoHot(args.twohot_bins, args.twohot_range)
+
+    def initial(self, batch: int, device):
+        return (torch.zeros(batch, self.n_agents, self.deter_dim, device=device),
+                torch.zeros(batch, self.n_agents, self.groups * self.classes, device=device))
+
+    def logits(self, raw):
+        """(..., S*C) -> (..., S, C) log-probabilities with 1% unimix (DreamerV3)."""
+        probs = torch.softmax(raw.unflatten(-1, (self.groups, self.classes)), -1)
+        return torch.log((1 - self.unimix) * probs + self.unimix / self.classes)
+
+    def sample(self, logits, uniform=None):
+        """One-hot sample, straight-through gradients. `uniform` (same shape) lets branches share their randomness."""
+        uniform = torch.rand_like(logits) if uniform is None else uniform
+        gumbel = -torch.log(-torch.log(uniform.clamp(1e-20, 1 - 1e-7)))
+        onehot = F.one_hot((logits + gumbel).argmax(-1), self.classes).to(logits.dtype)
+        probs = logits.exp()
+        return (onehot + probs - probs.detach()).flatten(-2)
+
+    def img_step(self, h, z, a, uniform=None):
+        """Communication block e_t = g(z_{t-1}, a_{t-1}); recurrent model h_{i,t} = f(h_{i,t-1}, e_{i,t});
+        transition predictor z_{i,t} ~ p(z | h_{i,t})."""
+        e = self.comm(torch.cat([z, a], -1))
+        h = self.gru(e.flatten(0, -2), h.flatten(0, -2)).view_as(h)
+        return h, self.sample(self.logits(self.prior_net(h)), uniform)
+
+    def obs_step(self, h, z, a, embed, first):
+        """One posterior step on real data; h, z, a are zeroed where an episode starts (first = 1)."""
+        keep = (1.0 - first).view(-1, 1, 1)
+        h, _ = self.img_step(h * keep, z * keep, a * keep)
+        prior = self.logits(self.prior_net(h))
+        post = self.logits(self.post_net(torch.cat([h, embed], -1)))  # representation model q(z | h, o)
+        return h, self.sample(post), prior, post
+
+    def embed(self, obs):
+        return self.encoder(with_agent_id(symlog(obs)))
+
+    def observe(self, obs, prev_act, first):
+        """Posterior filter over replayed sequences (T, B, N, .); returns h, z, prior and posterior logits."""
+        embed = self.embed(obs)
+        h, z = self.initial(obs.shape[1], obs.device)
+        out = []
+        for t in range(obs.shape[0]):
+            h, z, prior, post = self.obs_step(h, z, prev_act[t], embed[t], first[t])
+            out.append((h, z, prior, post))
+        return [torch.stack(v) for v in zip(*out)]
+
+    def features(self, h, z):
+        """Centralized trunk: Transformer over all agents' x_{i,t}, mean-pooled into one system feature."""
+        return self.trunk(torch.cat([h, z], -1)).mean(-2)
+
+    def reward_cont(self, h, z):
+        """Predicted team reward r_t and continuation probability c_t from the joint model state x_t."""
+        f = self.features(h, z)
+        return self.twohot.decode(self.reward_head(f)), torch.sigmoid(self.cont_head(f)).squeeze(-1)
+
+    def avail(self, h, z):
+        """Predicted available actions (..., N, A): probability > 0.5, and the likeliest one always, so that an
+        imagined agent can always act."""
+        logits = self.avail_head(with_agent_id(torch.cat([h, z], -1)))
+        return (logits > 0) | F.one_hot(logits.argmax(-1), logits.shape[-1]).bool()
+
+    def loss(self, batch, args: Args):
+        """Eq. 5/6: L_pred + beta_dyn L_dyn + beta_rep L_rep, averaged over (T, B)."""
+        h, z, prior, post = self.observe(batch["obs"], batch["prev_act"], batch["first"])
+        f = self.features(h, z)
+        kl_dyn, kl_rep = kl_losses(post, prior, args.free_nats)  # (T, B, N)
+        losses = {
+            # -ln p(s_t | x_t): unit Gaussian in symlog space
+            "pred_state": 0.5 * (self.state_head(f) - symlog(batch["state"])).pow(2).sum(-1).mean(),
+            "pred_reward": self.twohot.loss(self.reward_head(f), batch["reward"]).mean(),
+            "pred_cont": F.binary_cross_entropy_with_logits(self.cont_head(f).squeeze(-1), batch["cont"]),
+            "pred_avail": F.binary_cross_entropy_with_logits(self.avail_head(with_agent_id(torch.cat([h, z], -1))),
+                                                             batch["avail"], reduction="none").sum((-2, -1)).mean(),
+            # the joint latent is a product over agents, so its KL is the sum of the agents' KLs
+            "dyn": kl_dyn.sum(-1).mean(),
+            "rep": kl_rep.sum(-1).mean(),
+        }
+        scales = {"pred_state": 1.0, "pred_reward": 1.0, "pred_cont": 1.0, "pred_avail": 1.0, "dyn": args.beta_dyn,
+                  "rep": args.beta_rep}
+        assert losses.keys() == scales.keys()
+        return sum(scales[k] * v for k, v in losses.items()), losses
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Actor pi_i(a_i | x_{i,t}) (decentralized execution, Sec. 3.2) and critic V(x_t; psi) (Eq. 8)
+# ---------------------------------------------------------------------------------------------------------------
+class Actor(nn.Module):
+    """Categorical pi_i(a_i | x_{i,t}) over the available actions, with 1% unimix among them (DreamerV3); an
+    unavailable action has probability 0 and is never sampled. Actions are one-hot vectors (..., N, A)."""
+
+    def __init__(self, args: Args, x_dim: int, n_agents: int, n_actions: int):
+        super().__init__()
+        self.net = mlp(x_dim + n_agents, n_actions, args.hidden_dim, args.mlp_layers)
+        self.unimix = args.unimix
+
+    def log_probs(self, x, avail):
+        """log pi_i(. | x_i) over all actions, -inf where unavailable; avail is a bool mask (..., N, A)."""
+        probs = torch.softmax(self.net(with_agent_id(x)).masked_fill(~avail, -torch.inf), -1)
+        probs = (1 - self.unimix) * probs + self.unimix * avail / avail.sum(-1, keepdim=True)
+        return torch.where(avail, torch.log(torch.where(avail, probs, 1.0)), -torch.inf)  # no log(0) in backward
+
+    def sample(self, x, avail, uniform=None):
+        """Returns the one-hot action a (..., N, A) twice (the second is what the PPO ratio is taken of) and
+        log pi_i(a_i) (..., N). `uniform` (..., N, A) lets counterfactual branches share their Gumbel noise."""
+        logp = self.log_probs(x, avail)
+        uniform = torch.rand_like(logp) if uniform is None else uniform
+        idx = (logp - torch.log(-torch.log(uniform.clamp(1e-20, 1 - 1e-7)))).argmax(-1, keepdim=True)
+        a = torch.zeros_like(logp).scatter_(-1, idx, 1.0)
+        return a, a, logp.gather(-1, idx).squeeze(-1)
+
+    def log_prob_entropy(self, x, a, avail):
+        logp = self.log_probs(x, avail)
+        entropy = -(logp.exp() * logp.masked_fill(~avail, 0.0)).sum(-1)
+        return logp.gather(-1, a.argmax(-1, keepdim=True)).squeeze(-1), entropy
+
+    def greedy(self, x, avail):
+        logp = self.log_probs(x, avail)
+        return torch.zeros_like(logp).scatter_(-1, logp.argmax(-1, keepdim=True), 1.0)
+
+
+class Critic(nn.Module):
+    """V(x_t; psi) over the joint model states (Sec. 3.2), twohot symlog output (Eq. 8)."""
+
+    def __init__(self, args: Args, x_dim: int, n_agents: int):
+        super().__init__()
+        self.trunk = AgentTransformer(x_dim, n_agents, args.hidden_dim, args.critic_layers, args.heads, args.ff_dim)
+        self.head = mlp(args.hidden_dim, args.twohot_bins, args.hidden_dim, args.mlp_layers, zero_out=True)
+        self.twohot = TwoHot(args.twohot_bins, args.twohot_range)
+
+    def logits(self, h, z):
+        return self.head(self.trunk(torch.cat([h, z], -1)).mean(-2))
+
+    def value(self, h, z):
+        return self.twohot.decode(self.logits(h, z))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Imagination rollout (Fig. 1c) and counterfactual rollout (Eq. 9)
+# ---------------------------------------------------------------------------------------------------------------
+#   replay posterior x_0 --a_0--> x_1 --a_1--> ... --a_{H-1}--> x_H        (imagine)
+#                               r_1, c_1 from x_1 ...   r_H, c_H from x_H
+#   Eq. 9 from each x_t, branch 0 first action a_t, branch i+1 first action {d, a_-i,t}:
+#   x_t --first--> x'_{t+1} --pi--> ... x'_{t+Hc};  Q = sum_k gamma^k c' r'_{t+k+1} + gamma^Hc c' V(x'_{t+Hc})
+@torch.inference_mode()
+def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int):
+    """Roll the current joint policy H steps from start states h, z (B, N, .), each action masked by the predicted
+    available actions. Returns (H+1, B, N, .) states, (H, B, N, .) actions, their masks and log-probs, and (H, B)
+    predicted rewards r_{t+1} and continuations."""
+    hs, zs, acts, us, logps, rewards, conts, avails = [h], [z], [], [], [], [], [], []
+    for _ in range(horizon):
+        avail = wm.avail(h, z)
+        a, u, logp = actor.sample(torch.cat([h, z], -1), avail)
+        h, z = wm.img_step(h, z, a)
+        r, c = wm.reward_cont(h, z)
+        hs.append(h), zs.append(z), acts.append(a), us.append(u), logps.append(logp), rewards.append(r), conts.append(c)
+        avails.append(avail)
+    return {k: torch.stack(v) for k, v in dict(h=hs, z=zs, a=acts, u=us, logp=logps, reward=rewards, cont=conts,
+                                               avail=avails).items()}
+
+
+def branch_actions(a, default_action):
+    """(B, N, A) joint actions -> (B, N+1, N, A): branch 0 is a, branch i+1 is a with agent i's action set to d
+    (a scalar or an (A,) vector)."""
+    n = a.shape[1]
+    branches = a.unsqueeze(1).repeat(1, n + 1, 1, 1)
+    idx = torch.arange(n, device=a.device)
+    branches[:, idx + 1, idx] = default_action
+    return branches
+
+
+@torch.inference_mode()
+def counterfactual_q(wm: WorldModel, actor: Actor, critic: Critic, h, z, a, cf_horizon: int, gamma: float,
+                     default_action=0.0):
+    """Q(x_t, a; H_c) of Eq. 9 for the N+1 branches of every start state, as one batched rollout.
+    h, z, a: (B, N, .). Returns (B, N+1): column 0 the factual Q, column i+1 the Q with agent i's first action d.
+    All branches of a start state share their random numbers (latent samples, action noise), so an agent whose
+    action changes nothing gets exactly zero advantage."""
+    B, N = a.shape[:2]
+    fold = lambda t: t.unsqueeze(1).expand(B, N + 1, *t.shape[1:]).reshape(B * (N + 1), *t.shape[1:])
+    h, z, act = fold(h), fold(z), branch_actions(a, default_action).flatten(0, 1)
+    q = torch.zeros(B * (N + 1), device=a.device)
+    disc = torch.ones_like(q)
+    for k in range(max(cf_horizon, 1)):  # H_c = 0: one transition, then the critic alone
+        uniform = fold(torch.rand(B, N, wm.groups, wm.classes, device=a.device))
+        h, z = wm.img_step(h, z, act, uniform)
+        if k < cf_horizon:
+            r, c = wm.reward_cont(h, z)
+            q, disc = q + disc * r, disc * gamma * c
+        if k + 1 < cf_horizon:
+            act = actor.sample(torch.cat([h, z], -1), wm.avail(h, z), fold(torch.rand(B, N, a.shape[-1], device=a.device)))[0]
+    return (q + disc * critic.value(h, z)).view(B, N + 1)
+
+
+def counterfactual_advantage(q):
+    """Eq. 9: A_i = Q(x_t, a_t; H_c) - Q(x_t, {d, a_-i,t}; H_c). q: (B, N+1) -> (B, N)."""
+    return q[:, :1] - q[:, 1:]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Losses: actor Eq. 12, critic Eq. 8
+# ---------------------------------------------------------------------------------------------------------------
+def ppo_actor_loss(logp_new, logp_old, adv, clip_coef: float, weight=1.0):
+    """Eq. 12 as a loss to minimise: -E_t[sum_i min(rho_i A_i, clip(rho_i, 1-eps, 1+eps) A_i)], with one ratio
+    rho_{i,t} per agent (not their product: Eq. 9 always uses the up-to-date joint policy). Inputs (B, N);
+    `weight` (B,) discounts states after a predicted termination."""
+    ratio = (logp_new - logp_old).exp()
+    surrogate = torch.min(ratio * adv, ratio.clamp(1 - clip_coef, 1 + clip_coef) * adv)
+    return -(weight * surrogate.sum(-1)).mean(), ratio
+
+
+def critic_loss(critic: Critic, h, z, target):
+    """Eq. 8: -E_t[ln V(G_t | x_t; psi)] with the twohot symlog head."""
+    return critic.twohot.loss(critic.logits(h, z), target)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Replay buffer M_env: step t stores o_t, s_t, a_{t-1}, r_t, c_t, first_t, avail_t (Dreamer convention)
+# ---------------------------------------------------------------------------------------------------------------
+class Replay:
+    def __init__(self, capacity: int, n_agents: int, obs_dim: int, act_dim: int, state_dim: int):
+        self.capacity, self.size, self.pos = capacity, 0, 0
+        self.data = {
+            "obs": np.zeros((capacity, n_agents, obs_dim), np.float32),
+            "state": np.zeros((capacity, state_dim), np.float32),
+            "prev_act": np.zeros((capacity, n_agents, act_dim), np.float32),
+            "avail": np.zeros((capacity, n_agents, act_dim), np.float32),
+            "reward": np.zeros(capacity, np.float32),
+            "cont": np.zeros(capacity, np.float32),
+            "first": np.zeros(capacity, np.float32),
+        }
+
+    def add(self, **step):
+        for k, v in step.items():
+            self.data[k][self.pos] = v
+        self.pos = (self.pos + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, rng: np.random.Generator, batch: int, length: int, device):
+        """batch sequences of `length` consecutive steps as (T, B, ...) tensors, never across the write position."""
+        oldest = self.pos if self.size == self.capacity else 0
+        starts = (oldest + rng.integers(0, self.size - length + 1, batch)) % self.capacity
+        idx = (starts[None, :] + np.arange(length)[:, None]) % self.capacity
+        return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Algorithm 1, one training iteration: model learning phase, then policy learning phase
+# ---------------------------------------------------------------------------------------------------------------
+class Learner:
+    def __init__(self, args: Args, env, device):
+        self.args, self.device = args, device
+        N, A = env.n_agents, env.act_dim
+        self.wm = WorldModel(args, N, env.obs_dim, A, env.state_dim).to(device)
+        self.actor = Actor(args, self.wm.x_dim, N, A).to(device)
+        self.critic = Critic(args, self.wm.x_dim, N).to(device)
+        self.slow_critic = Critic(args, self.wm.x_dim, N).to(device)
+        self.slow_critic.load_state_dict(self.critic.state_dict())
+        self.slow_critic.requires_grad_(False)
+        self.wm_opt = torch.optim.Adam(self.wm.parameters(), lr=args.model_lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.actor_lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=args.critic_lr)
+        self.ent_coef = args.ent_coef
+        # d of Eq. 9: the zero vector (Sec. 3.2), or the one-hot stop / no-op action
+        self.default_action = 0.0 if args.default_action == "zero" else torch.eye(A, device=device)[env.noop_action]
+
+    def step(self, opt, params, loss):
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(params, self.args.max_grad_norm)
+        opt.step()
+        return grad_norm
+
+    def train_model(self, replay: Replay, rng):
+        """Algorithm 1 lines 6-10."""
+        args, logs = self.args, []
+        for _ in range(args.model_epochs):
+            batch = replay.sample(rng, args.model_batch_size, args.seq_len, self.device)
+            total, losses = self.wm.loss(batch, args)
+            self.step(self.wm_opt, self.wm.parameters(), total)
+            logs.append({f"losses/model_{k}": v.item() for k, v in losses.items()} | {"losses/model": total.item()})
+        return logs
+
+    def imagination_batch(self, replay: Replay, rng):
+        """Algorithm 1 lines 13-15: posterior start states from replay, an imagined rollout, Eq. 8 targets.
+        Returns the H * B imagined states (flattened) with their actions, old log-probs, targets and weights."""
+        args = self.args
+        with torch.inference_mode():
+            batch = replay.sample(rng, args.imag_batch_size, args.seq_len, self.device)
+            h0, z0 = self.wm.observe(batch["obs"], batch["prev_act"], batch["first"])[:2]
+            traj = imagine(self.wm, self.actor, h0.flatten(0, 1), z0.flatten(0, 1), args.imag_horizon)
+            values = self.slow_critic.value(traj["h"][1:], traj["z"][1:])
+            traj["target"] = lambda_return(traj["reward"], args.gamma * traj["cont"], values, args.gae_lambda)
+            # states after a predicted termination carry no weight (DreamerV3)
+            traj["weight"] = torch.cat([torch.ones_like(traj["cont"][:1]), traj["cont"][:-1]]).cumprod(0)
+        H = args.imag_horizon  # x_H only bootstraps; (H, B, ...) -> (H*B, ...), cloned out of inference mode
+        return {k: traj[k][:H].flatten(0, 1).clone() for k in ("h", "z", "a", "u", "logp", "target", "weight", "avail")}
+
+    def advantages(self, d):
+        """Algorithm 1 line 17: Eq. 9 for every imagined state with the up-to-date policy, in chunks of start states."""
+        chunks = zip(*(d[k].split(self.args.cf_batch_size) for k in ("h", "z", "a")))
+        q = torch.cat([counterfactual_q(self.wm, self.actor, self.slow_critic, h, z, a, self.args.cf_horizon,
+                                        self.args.gamma, self.default_action) for h, z, a in chunks])
+        return counterfactual_advantage(q).clone()
+
+    def ppo_update(self, d, adv, mb):
+        """Algorithm 1 lines 18-19 on one minibatch: actor by Eq. 12 plus the entropy bonus, critic by Eq. 8."""
+        args = self.args
+        logp, entropy = self.actor.log_prob_entropy(torch.cat([d["h"][mb], d["z"][mb]], -1), d["u"][mb], d["avail"][mb])
+        pg_loss, ratio = ppo_actor_loss(logp, d["logp"][mb], adv[mb], args.clip_coef, d["weight"][mb])
+        ent = (d["weight"][mb, None] * entropy).sum(-1).mean()
+        self.step(self.actor_opt, self.actor.parameters(), pg_loss - self.ent_coef * ent)
+        self.ent_coef *= args.ent_decay
+        v_loss = (d["weight"][mb] * critic_loss(self.critic, d["h"][mb], d["z"][mb], d["target"][mb])).mean()
+        self.step(self.critic_opt, self.critic.parameters(), v_loss)
+        with torch.no_grad():  # slow target critic (authors' code: EMA fraction 0.02)
+            for p, sp in zip(self.critic.parameters(), self.slow_critic.parameters()):
+                sp.lerp_(p, args.critic_ema)
+        return {"losses/actor": pg_loss.item(), "losses/critic": v_loss.item(), "losses/entropy": ent.item(),
+                "losses/clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item()}
+
+    def train_policy(self, replay: Replay, rng, times: dict):
+        """Algorithm 1 lines 12-21."""
+        logs = []
+        for _ in range(self.args.imag_epochs):
+            with timed(times, "imagination"):
+                d = self.imagination_batch(replay, rng)
+            for _ in range(self.args.ppo_epochs):
+                with timed(times, "counterfactual"):
+                    adv = self.advantages(d)
+                # the authors' code (as MAMBA) standardises advantages, and its entropy bonus is tuned to that; a
+                # division by the std alone keeps an agent without effect at exactly zero
+                adv_std = adv.std()
+                logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
+                            | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
+                            | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv_std.item()})
+                adv = adv / (adv_std + 1e-8)
+                with timed(times, "ppo"):
+                    for mb in torch.randperm(len(adv), device=self.device).split(self.args.ppo_minibatch_size):
+                        logs.append(self.ppo_update(d, adv, mb))
+        return logs
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Acting in the real environment (decentralized execution) and evaluation
+# ---------------------------------------------------------------------------------------------------------------
+@torch.inference_mode()
+def policy_step(wm: WorldModel, actor: Actor, h, z, obs, prev_act, first: float, avail, greedy: bool = False):
+    """Posterior filter on the new observation o_t, then a_{i,t} ~ pi_i(. | x_{i,t}) among the available actions
+    (the likeliest when greedy). Returns the one-hot actions (N, A)."""
+    device = h.device
+    h, z = wm.obs_step(h, z, torch.as_tensor(prev_act, device=device)[None],
+                       wm.embed(torch.as_tensor(obs, device=device)[None]), torch.tensor([first], device=device))[:2]
+    x, avail = torch.cat([h, z], -1), torch.as_tensor(avail, device=device)[None] > 0
+    action = actor.greedy(x, avail) if greedy else actor.sample(x, avail)[0]
+    return h, z, action[0].cpu().numpy()
+
+
+def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device):
+    """Win rate and mean team return of the greedy joint policy over `episodes` battles of a separate environment."""
+    returns, wins = [], []
+    for _ in range(episodes):
+        obs, _, avail = env.reset()
+        h, z = wm.initial(1, device)
+        prev_act, first, done, ep_return = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0, False, 0.0
+        while not done:
+            h, z, prev_act = policy_step(wm, actor, h, z, obs, prev_act, first, avail, greedy=True)
+            obs, _, avail, reward, terminated, truncated, won = env.step(prev_act.argmax(-1))
+            first, done, ep_return = 0.0, terminated or truncated, ep_return + reward
+        returns.append(ep_return)
+        wins.append(won)
+    return {"eval/win_rate": float(np.mean(wins)), "eval/episodic_return": float(np.mean(returns))}
+
+
+@contextmanager
+def timed(totals: dict, name: str):
+    """Adds the seconds spent inside the block to totals[name]."""
+    t0 = time.perf_counter()
+    yield
+    totals[name] = totals.get(name, 0.0) + time.perf_counter() - t0
+
+
+def mean_logs(logs):
+    """Mean of every key over a list of metric dicts (keys may differ between dicts)."""
+    keys = dict.fromkeys(k for d in logs for k in d)
+    return {k: float(np.mean([d[k] for d in logs if k in d])) for k in keys}
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    try:
+        check_args(args)
+        env = make_env(args.map_name, args.backend, args.seed)
+        eval_env = make_env(args.map_name, args.backend, args.seed + 10_000)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    run_name = f"{args.map_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.runs_dir, run_name)
+    os.makedirs(run_dir)
+    with open(os.path.join(run_dir, "args.json"), "w") as f:
+        json.dump(asdict(args), f, indent=2)
+    with open(os.path.join(run_dir, "command.txt"), "w") as f:
+        f.write(shlex.join([sys.executable] + sys.argv) + "\n")
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args), name=run_name)
+    metrics_file = open(os.path.join(run_dir, "metrics.jsonl"), "a")
+
+    def log(global_step, metrics):
+        metrics_file.write(json.dumps({"global_step": global_step} | metrics) + "\n")
+        metrics_file.flush()
+        if args.track:
+            wandb.log(metrics, step=global_step)
+
+    # seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.use_deterministic_algorithms(args.torch_deterministic)
+    rng = np.random.default_rng(args.seed)
+    device = torch.device("cuda" if args.cuda else "cpu")
+
+    learner = Learner(args, env, device)
+    wm, actor = learner.wm, learner.actor
+    replay = Replay(min(args.buffer_size, args.total_timesteps), env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
+
+    from tqdm import tqdm
+
+    progress = tqdm(total=args.total_timesteps, unit="step", dynamic_ncols=True, mininterval=1.0)
+    start_time, ep_return, ep_len, won_history = time.time(), 0.0, 0, deque(maxlen=args.win_rate_window)
+    obs, state, avail = env.reset()
+    prev_act = np.zeros((env.n_agents, env.act_dim), np.float32)
+    replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0, avail=avail)
+    h, z = wm.initial(1, device)
+    first = 1.0
+    for global_step in range(1, args.total_timesteps + 1):
+        h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first, avail)
+        if global_step <= args.learning_starts:  # uniform among the available actions
+            action = np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
+        obs, state, avail, reward, terminated, truncated, won = env.step(action.argmax(-1))
+        ep_return, ep_len, prev_act, first = ep_return + reward, ep_len + 1, action, 0.0
+        replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated), first=0.0,
+                   avail=avail)
+        progress.update(1)
+        if terminated or truncated:
+            won_history.append(won)
+            progress.set_postfix(ret=f"{ep_return:.2f}", win=f"{np.mean(won_history):.2f}",
+                                 sps=f"{global_step / (time.time() - start_time):.0f}")
+            log(global_step, {"charts/episodic_return": ep_return, "charts/episodic_length": ep_len,
+                              "charts/battle_won": float(won), "charts/win_rate": float(np.mean(won_history)),
+                              "charts/SPS": global_step / (time.time() - start_time)})
+            ep_return, ep_len = 0.0, 0
+            obs, state, avail = env.reset()
+            prev_act = np.zeros_like(prev_act)
+            replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0, avail=avail)
+            first = 1.0
+            if global_step >= args.learning_starts:  # Algorithm 1: learn after every episode
+                times = {}
+                with timed(times, "model"):
+                    model_logs = learner.train_model(replay, rng)
+                policy_logs = learner.train_policy(replay, rng, times)
+                log(global_step, mean_logs(model_logs) | mean_logs(policy_logs)
+                    | {f"time/{k}_s": v for k, v in times.items()} | {"charts/ent_coef": learner.ent_coef})
+        if args.eval_interval and global_step % args.eval_interval == 0:
+            log(global_step, evaluate(eval_env, wm, actor, args.eval_episodes, device))
+    progress.close()
+    env.close()
+    eval_env.close()
+    metrics_file.close()
+    if args.track:
+        wandb.finish()

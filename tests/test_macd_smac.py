@@ -1,0 +1,267 @@
+import json
+import math
+import os
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import macd_mamujoco  # noqa: E402
+import macd_smac  # noqa: E402
+from envs import smac as smac_envs  # noqa: E402
+from macd_smac import (  # noqa: E402
+    Args, Learner, counterfactual_advantage, counterfactual_q, imagine, policy_step,
+)
+
+TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
+TINY_FLAGS = ["--map-name", "3m", "--total-timesteps", "200", "--learning-starts", "60", "--model-epochs", "2",
+              "--model-batch-size", "4", "--seq-len", "8", "--imag-epochs", "1", "--imag-batch-size", "2",
+              "--imag-horizon", "4", "--ppo-epochs", "2", "--ppo-minibatch-size", "16", "--hidden-dim", "32",
+              "--deter-dim", "32", "--stoch-groups", "4", "--stoch-classes", "4", "--heads", "2", "--ff-dim", "64",
+              "--cf-horizon", "2", "--eval-interval", "100", "--eval-episodes", "2", "--win-rate-window", "4"]
+SMAX_PAPER_MAPS = ["2s3z", "3s_vs_4z", "3s5z", "3s_vs_5z", "5m_vs_6m"]  # Table 1 minus MMM (no medivac in SMAX)
+
+
+@pytest.fixture(scope="module")
+def env_3m():
+    return smac_envs.make_env("3m", "smax", seed=0)
+
+
+# --- the shared parts of the two scripts compute the same ----------------------------------------------------------
+@pytest.mark.parametrize("module", [macd_mamujoco, macd_smac])
+def test_shared_math_in_both_scripts(module):
+    th = module.TwoHot(5, 2.0)
+    assert torch.allclose(th.encode(torch.tensor(math.expm1(0.25))), torch.tensor([0.0, 0.0, 0.75, 0.25, 0.0]))
+    g = module.lambda_return(torch.tensor([1.0, 2.0]), torch.tensor([0.5, 0.5]), torch.tensor([4.0, 8.0]), 1.0)
+    assert torch.allclose(g, torch.tensor([1 + 0.5 * 2 + 0.25 * 8, 2 + 0.5 * 8]))
+    loss, _ = module.ppo_actor_loss(torch.log(torch.tensor([[1.5, 0.5]])), torch.zeros(1, 2),
+                                    torch.tensor([[1.0, -2.0]]), 0.2)
+    assert loss.item() == pytest.approx(-(1.2 - 1.6))
+
+
+# --- the environment wrapper -------------------------------------------------------------------------------------
+@pytest.mark.parametrize("map_name", SMAX_PAPER_MAPS)
+def test_sampled_actions_are_always_available_dead_agents_included(map_name):
+    """Random-policy battles on every SMAX map of Table 1: the actor (masked by the real available actions) never
+    picks an unavailable action, also for dead agents, whose only available action is stop."""
+    env = smac_envs.make_env(map_name, "smax", seed=0)
+    torch.manual_seed(0)
+    learner = Learner(Args(**TINY), env, torch.device("cpu"))
+    obs, _, avail = env.reset()
+    h, z = learner.wm.initial(1, "cpu")
+    prev, first, dead_steps = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0, 0
+    for _ in range(300):
+        h, z, action = policy_step(learner.wm, learner.actor, h, z, obs, prev, first, avail)
+        assert action.sum(-1).tolist() == [1.0] * env.n_agents
+        assert (avail[np.arange(env.n_agents), action.argmax(-1)] == 1).all()
+        dead_steps += int((avail.sum(-1) == 1).sum())
+        obs, _, avail, _, terminated, truncated, _ = env.step(action.argmax(-1))
+        prev, first = action, 0.0
+        if terminated or truncated:
+            obs, _, avail = env.reset()
+            h, z, prev, first = *learner.wm.initial(1, "cpu"), np.zeros_like(prev), 1.0
+    assert dead_steps > 0  # the check covered dead agents
+
+
+def test_smax_wrapper_shapes_and_episode_end(env_3m):
+    obs, state, avail = env_3m.reset()
+    assert obs.shape == (3, env_3m.obs_dim) and state.shape == (env_3m.state_dim,) and avail.shape == (3, 8)
+    assert env_3m.noop_action == 4 and avail[:, 4].all()
+    def stand_still():
+        env_3m.reset()
+        for t in range(1, 101):
+            *_, terminated, truncated, won = env_3m.step(np.full(3, env_3m.noop_action))
+            if terminated or truncated:
+                return t, terminated, truncated, won
+
+    # standing still, the allies are shot dead by the heuristic enemy: a lost battle ends the episode
+    t, terminated, truncated, won = stand_still()
+    assert t < env_3m.max_steps and (terminated, truncated, won) == (True, False, False)
+    limit, env_3m.max_steps = env_3m.max_steps, 5  # a time limit before that is a truncation, not a termination
+    try:
+        assert stand_still() == (5, False, True, False)
+    finally:
+        env_3m.max_steps = limit
+
+
+@pytest.mark.parametrize("map_name,backend,message", [
+    ("MMM", "smax", "MMM needs a medivac, which SMAX lacks; use --backend sc2"),
+    ("4s4z", "smax", "unknown --map-name '4s4z' for smax; choose from"),
+])
+def test_bad_maps_are_one_line_errors(map_name, backend, message):
+    with pytest.raises(ValueError, match=message):
+        smac_envs.check_env_args(map_name, backend)
+
+
+def test_sc2_backend_maps_starcraft_env(monkeypatch, tmp_path):
+    """oxwhirl's StarCraft2Env (faked: StarCraft II cannot be installed here) behind the same interface."""
+
+    class FakeSC2:
+        def __init__(self, map_name, difficulty, seed):
+            assert difficulty == "7"
+            self.t = 0
+
+        def get_env_info(self):
+            return {"n_agents": 2, "n_actions": 7, "obs_shape": 5, "state_shape": 9, "episode_limit": 3}
+
+        def reset(self):
+            self.t = 0
+
+        def get_obs(self):
+            return [np.zeros(5)] * 2
+
+        def get_state(self):
+            return np.zeros(9)
+
+        def get_avail_actions(self):
+            return [[1, 1, 0, 0, 0, 0, 0]] * 2
+
+        def step(self, actions):
+            self.t += 1
+            return 0.5, self.t == 3, {"episode_limit": self.t == 3, "battle_won": False}
+
+        def close(self):
+            pass
+
+    fake = types.ModuleType("smac.env")
+    fake.StarCraft2Env = FakeSC2
+    monkeypatch.setitem(sys.modules, "smac", types.ModuleType("smac"))
+    monkeypatch.setitem(sys.modules, "smac.env", fake)
+    monkeypatch.setenv("SC2PATH", str(tmp_path))
+    env = smac_envs.make_env("MMM", "sc2", seed=0)
+    obs, state, avail = env.reset()
+    assert (env.n_agents, env.act_dim, obs.shape, avail.shape) == (2, 7, (2, 5), (2, 7))
+    assert env.step(np.zeros(2))[3:] == (0.5, False, False, False)
+    env.step(np.zeros(2))
+    assert env.step(np.zeros(2))[3:] == (0.5, False, True, False)  # the time limit is a truncation
+
+
+def test_sc2_backend_missing_is_a_one_line_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "smac.env", None)  # import fails
+    with pytest.raises(ValueError, match="needs oxwhirl's SMAC"):
+        smac_envs.check_env_args("MMM", "sc2")
+
+
+# --- the categorical actor and the available-action predictor ------------------------------------------------------
+def test_masked_categorical_actor_with_unimix(env_3m):
+    learner = Learner(Args(**TINY), env_3m, torch.device("cpu"))
+    x = torch.randn(4, 3, learner.wm.x_dim)
+    avail = torch.zeros(4, 3, 8, dtype=torch.bool)
+    avail[..., [1, 4, 6]] = True
+    avail[:, 2] = False
+    avail[:, 2, 4] = True  # agent 2 is dead: stop only
+    logp = learner.actor.log_probs(x, avail)
+    assert torch.isinf(logp[~avail]).all() and torch.allclose(logp.exp().sum(-1), torch.ones(4, 3))
+    assert (logp[avail].exp() >= 0.01 / 3 - 1e-7).all()  # 1% unimix over the available actions
+    assert torch.equal(logp[:, 2, 4], torch.zeros(4))
+    a, _, lp = learner.actor.sample(x, avail)
+    logp2, entropy = learner.actor.log_prob_entropy(x, a, avail)
+    assert torch.allclose(lp, logp2) and torch.isfinite(entropy).all()
+    assert torch.allclose(entropy[:, 2], torch.zeros(4))
+    (logp2.sum() + entropy.sum()).backward()  # masked actions must not turn gradients into NaN (log 0)
+    assert all(torch.isfinite(p.grad).all() for p in learner.actor.parameters())
+
+
+def test_predicted_unavailable_actions_are_never_imagined(env_3m):
+    torch.manual_seed(0)
+    args = Args(**TINY)
+    learner = Learner(args, env_3m, torch.device("cpu"))
+    with torch.no_grad():  # the predictor says: actions 0, 1 and 5 are never available
+        last = learner.wm.avail_head[-1]
+        last.weight.zero_()
+        last.bias.fill_(5.0)
+        last.bias[[0, 1, 5]] = -5.0
+    h = torch.randn(64, 3, args.deter_dim)
+    z = learner.wm.sample(learner.wm.logits(torch.randn(64, 3, 16)))
+    traj = imagine(learner.wm, learner.actor, h, z, horizon=6)
+    picked = traj["a"].argmax(-1)
+    assert not torch.isin(picked, torch.tensor([0, 1, 5])).any()
+    assert len(picked.unique()) >= 4  # the rest are sampled
+    seen = []  # the counterfactual rollout masks its actions in the same way
+    sample = learner.actor.sample
+
+    def spy(x, avail, uniform=None):
+        out = sample(x, avail, uniform)
+        seen.append(out[0].argmax(-1))
+        return out
+
+    learner.actor.sample = spy
+    counterfactual_q(learner.wm, learner.actor, learner.critic, h, z, traj["a"][0], 4, 0.99)
+    assert len(seen) == 3 and not torch.isin(torch.cat(seen), torch.tensor([0, 1, 5])).any()
+
+
+# --- Eq. 9 with one-hot actions on a hand-built model ------------------------------------------------------------
+class HandWorld:
+    """h_{i,t} is agent i's last one-hot action; the reward after each transition is 1 if agent 0's action was 2.
+    Every action is always available. Agent 1's action changes nothing."""
+    groups, classes = 1, 2
+
+    def img_step(self, h, z, a, uniform=None):
+        return a.clone(), z
+
+    def reward_cont(self, h, z):
+        return h[:, 0, 2], torch.ones(h.shape[0])
+
+    def avail(self, h, z):
+        return torch.ones_like(h, dtype=torch.bool)
+
+
+class HandActor:
+    """Every agent always takes action 0."""
+
+    def sample(self, x, avail, uniform=None):
+        a = torch.zeros(*x.shape[:-1], 4)
+        a[..., 0] = 1
+        return a, a, torch.zeros(x.shape[:-1])
+
+
+class HandCritic:
+    def value(self, h, z):
+        return torch.full((h.shape[0],), 5.0)
+
+
+@pytest.mark.parametrize("default,expected", [(0.0, [1.0, 0.0]), (torch.eye(4)[2], [0.0, 0.0])])
+def test_discrete_counterfactual_advantage_on_hand_built_model(default, expected):
+    a = torch.eye(4)[torch.tensor([[2, 3]])]  # one start state: agent 0 takes action 2, agent 1 action 3
+    h = torch.zeros(1, 2, 4)
+    q = counterfactual_q(HandWorld(), HandActor(), HandCritic(), h, h, a, 3, 0.9, default)
+    # factual: r_1 = 1, then r = 0 (the policy takes action 0), then 0.9^3 V = 0.729 * 5
+    assert q[0, 0].item() == pytest.approx(1 + 0.729 * 5)
+    # d = zero vector: agent 0 loses its reward of 1; d = one-hot of action 2 (as if 2 were the no-op): nothing lost
+    assert torch.allclose(counterfactual_advantage(q), torch.tensor([expected]))
+
+
+# --- the script as a user runs it --------------------------------------------------------------------------------
+def run_script(tmp_path, *flags):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "macd_smac.py"), "--runs-dir", str(tmp_path), *flags],
+                          capture_output=True, text=True, cwd=ROOT, timeout=900)
+
+
+@pytest.mark.parametrize("extra", [[], ["--default-action", "noop", "--cf-horizon", "0"]])
+def test_smoke_run_writes_win_rates(tmp_path, extra):
+    out = run_script(tmp_path, *TINY_FLAGS, *extra)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (run_dir,) = tmp_path.iterdir()
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    episodes = [r for r in rows if "charts/episodic_return" in r]
+    assert episodes and all(0.0 <= r["charts/win_rate"] <= 1.0 and r["charts/battle_won"] in (0.0, 1.0) for r in episodes)
+    updates = [r for r in rows if "losses/model_pred_avail" in r]
+    assert updates and all(math.isfinite(r["losses/actor"]) for r in updates)
+    evals = [r for r in rows if "eval/win_rate" in r]
+    assert [r["global_step"] for r in evals] == [100, 200]
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--map-name", "MMM"], "MMM needs a medivac"),
+    (["--cf-horizon", "-2"], "--cf-horizon must be >= 0"),
+])
+def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
+    out = run_script(tmp_path, *flags)
+    assert out.returncode != 0 and message in out.stderr and "Traceback" not in out.stderr
+    assert list(tmp_path.iterdir()) == []
