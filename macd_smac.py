@@ -79,7 +79,8 @@ class Args:
     cf_batch_size: int = 512
     """start states per batched counterfactual rollout (x N+1 branches); bounds memory only"""
     cf_horizon: int = 8
-    """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best; the authors' SMAC code uses 1). 0 = critic only: A_i = V(x'_1) - V(x'_1 with d
+    """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best; the authors' SMAC code uses 1).
+    0 = critic only: A_i = V(x'_1) - V(x'_1 with d
     for agent i) after one imagined transition, no reward term"""
 
     # --- losses and optimisation ---
@@ -150,8 +151,8 @@ def check_args(args: Args) -> None:
     if args.total_timesteps is None:
         args.total_timesteps = TABLE1_STEPS.get(args.map_name, 200_000)
     positive = ["total_timesteps", "win_rate_window", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
-                "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups", "stoch_classes",
-                "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers"]
+                "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups",
+                "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes"]
     for name in positive:
@@ -274,7 +275,8 @@ class WorldModel(nn.Module):
     def __init__(self, args: Args, n_agents: int, obs_dim: int, act_dim: int, state_dim: int):
         super().__init__()
         H, S, C = args.hidden_dim, args.stoch_groups, args.stoch_classes
-        self.n_agents, self.deter_dim, self.groups, self.classes, self.unimix = n_agents, args.deter_dim, S, C, args.unimix
+        self.n_agents, self.deter_dim, self.groups, self.classes = n_agents, args.deter_dim, S, C
+        self.unimix = args.unimix
         self.x_dim = args.deter_dim + S * C
         self.encoder = mlp(obs_dim + n_agents, H, H, args.mlp_layers)  # per-agent embedding of o_{i,t}
         self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim)
@@ -306,17 +308,20 @@ class WorldModel(nn.Module):
         probs = logits.exp()
         return (onehot + probs - probs.detach()).flatten(-2)
 
-    def img_step(self, h, z, a, uniform=None):
-        """Communication block e_t = g(z_{t-1}, a_{t-1}); recurrent model h_{i,t} = f(h_{i,t-1}, e_{i,t});
-        transition predictor z_{i,t} ~ p(z | h_{i,t})."""
+    def recurrent(self, h, z, a):
+        """Communication block e_t = g(z_{t-1}, a_{t-1}) over agents, recurrent model h_{i,t} = f(h_{i,t-1}, e_{i,t})"""
         e = self.comm(torch.cat([z, a], -1))
-        h = self.gru(e.flatten(0, -2), h.flatten(0, -2)).view_as(h)
+        return self.gru(e.flatten(0, -2), h.flatten(0, -2)).view_as(h)
+
+    def img_step(self, h, z, a, uniform=None):
+        """One imagined step: the recurrent model, then the transition predictor z_{i,t} ~ p(z | h_{i,t})."""
+        h = self.recurrent(h, z, a)
         return h, self.sample(self.logits(self.prior_net(h)), uniform)
 
     def obs_step(self, h, z, a, embed, first):
         """One posterior step on real data; h, z, a are zeroed where an episode starts (first = 1)."""
         keep = (1.0 - first).view(-1, 1, 1)
-        h, _ = self.img_step(h * keep, z * keep, a * keep)
+        h = self.recurrent(h * keep, z * keep, a * keep)
         prior = self.logits(self.prior_net(h))
         post = self.logits(self.post_net(torch.cat([h, embed], -1)))  # representation model q(z | h, o)
         return h, self.sample(post), prior, post
@@ -444,8 +449,8 @@ def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int):
         r, c = wm.reward_cont(h, z)
         hs.append(h), zs.append(z), acts.append(a), us.append(u), logps.append(logp), rewards.append(r), conts.append(c)
         avails.append(avail)
-    return {k: torch.stack(v) for k, v in dict(h=hs, z=zs, a=acts, u=us, logp=logps, reward=rewards, cont=conts,
-                                               avail=avails).items()}
+    out = dict(h=hs, z=zs, a=acts, u=us, logp=logps, reward=rewards, cont=conts, avail=avails)
+    return {k: torch.stack(v) for k, v in out.items()}
 
 
 def branch_actions(a, default_action):
@@ -477,7 +482,8 @@ def counterfactual_q(wm: WorldModel, actor: Actor, critic: Critic, h, z, a, cf_h
             r, c = wm.reward_cont(h, z)
             q, disc = q + disc * r, disc * gamma * c
         if k + 1 < cf_horizon:
-            act = actor.sample(torch.cat([h, z], -1), wm.avail(h, z), fold(torch.rand(B, N, a.shape[-1], device=a.device)))[0]
+            noise = fold(torch.rand(B, N, a.shape[-1], device=a.device))
+            act = actor.sample(torch.cat([h, z], -1), wm.avail(h, z), noise)[0]
     return (q + disc * critic.value(h, z)).view(B, N + 1)
 
 
@@ -744,7 +750,8 @@ if __name__ == "__main__":
             prev_act = np.zeros_like(prev_act)
             replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0, avail=avail)
             first = 1.0
-            if global_step >= args.learning_starts:  # Algorithm 1: learn after every episode
+            # Algorithm 1: learn after every episode (not after the last one)
+            if args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len:
                 times = {}
                 with timed(times, "model"):
                     model_logs = learner.train_model(replay, rng)

@@ -6,8 +6,6 @@
 Per step: observations (N, obs_dim), the global state, available actions (N, n_actions), the team reward,
 terminated (the battle ended), truncated (the time limit), and whether the battle was won.
 """
-import contextlib
-import io
 import os
 
 import numpy as np
@@ -22,12 +20,12 @@ def smax_maps() -> list[str]:
 
 
 def _import_smax():
-    """Import JaxMARL quietly (it prints a notice about optional submodules) and register 3s_vs_4z."""
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        import jax
-        import jax.numpy as jnp
-        import jaxmarl
-        from jaxmarl.environments.smax import smax_env
+    """Import JaxMARL (it prints two lines about optional submodules, harmless) and register 3s_vs_4z."""
+    import jax
+    import jax.numpy as jnp
+    import jaxmarl
+    from jaxmarl.environments.smax import smax_env
+
     if "3s_vs_4z" not in smax_env.MAP_NAME_TO_SCENARIO:  # absent from SMAX: 3 stalkers (type 2) vs 4 zealots (type 3)
         smax_env.register_scenario("3s_vs_4z", smax_env.Scenario(jnp.array([2, 2, 2, 3, 3, 3, 3], dtype=jnp.uint8),
                                                                  3, 4, False, False))

@@ -270,22 +270,25 @@ def test_world_model_learns_reward_of_real_halfcheetah_data():
 
 # --- the script as a user runs it ------------------------------------------------------------------------------
 def run_script(tmp_path, *flags):
-    return subprocess.run([sys.executable, os.path.join(ROOT, "macd_mamujoco.py"), "--runs-dir", str(tmp_path),
-                           *flags], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    """The script as a user runs it, with runs under tmp_path/runs and wandb (if --track) offline in tmp_path."""
+    env = dict(os.environ, WANDB_MODE="offline", WANDB_DIR=str(tmp_path), WANDB_SILENT="true")
+    return subprocess.run([sys.executable, os.path.join(ROOT, "macd_mamujoco.py"), "--runs-dir",
+                           str(tmp_path / "runs"), *flags], capture_output=True, text=True, cwd=ROOT, timeout=600, env=env)
 
 
-@pytest.mark.parametrize("extra", [["--cf-horizon", "2"], ["--cf-horizon", "0"]])
+@pytest.mark.parametrize("extra", [["--cf-horizon", "2", "--track"], ["--cf-horizon", "0"]])
 def test_smoke_run_writes_metrics(tmp_path, extra):
     out = run_script(tmp_path, *TINY_FLAGS, *extra)
     assert out.returncode == 0, out.stderr[-3000:]
-    (run_dir,) = tmp_path.iterdir()
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert ("--track" in extra) == (tmp_path / "wandb").is_dir()
     assert json.loads((run_dir / "args.json").read_text())["cf_horizon"] == int(extra[1])
     assert "macd_mamujoco.py" in (run_dir / "command.txt").read_text()
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     episodes = [r for r in rows if "charts/episodic_return" in r]
     updates = [r for r in rows if "losses/model" in r]
     assert [r["global_step"] for r in episodes] == [80, 160, 240]
-    assert len(updates) == 3
+    assert len(updates) == 2  # after the episodes ending at 80 and 160; none after the last one
     for key in ["losses/model_pred_state", "losses/model_pred_reward", "losses/model_pred_cont", "losses/model_dyn",
                 "losses/model_rep", "losses/actor", "losses/critic", "credit/abs_adv_agent0", "credit/abs_adv_agent1",
                 "time/model_s", "time/imagination_s", "time/counterfactual_s", "time/ppo_s"]:
@@ -300,9 +303,11 @@ def test_smoke_run_writes_metrics(tmp_path, extra):
     (["--agent-conf", "3x2"], "--agent-conf '3x2' is not one of HalfCheetah's: 2x3, 6x1"),
     (["--cf-horizon", "-1"], "--cf-horizon must be >= 0"),
     (["--imag-batch-size", "0"], "--imag-batch-size must be > 0"),
+    pytest.param(["--cuda"], "--cuda given but torch sees no CUDA device",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
 ])
 def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
     out = run_script(tmp_path, *flags)
     assert out.returncode != 0
-    assert message in out.stderr and "Traceback" not in out.stderr
-    assert list(tmp_path.iterdir()) == []
+    assert message in out.stderr and "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "runs").exists()

@@ -90,6 +90,34 @@ def test_smax_wrapper_shapes_and_episode_end(env_3m):
         env_3m.max_steps = limit
 
 
+def test_smax_wrapper_is_deterministic_under_a_seed():
+    def rollout(seed):
+        env, rng, out = smac_envs.make_env("3m", "smax", seed=seed), np.random.default_rng(0), []
+        obs, _, avail = env.reset()
+        for _ in range(40):
+            obs, _, avail, reward, terminated, truncated, _ = env.step([rng.choice(np.flatnonzero(r)) for r in avail])
+            out.append(np.concatenate([obs.ravel(), [reward]]))
+            if terminated or truncated:
+                obs, _, avail = env.reset()
+        return np.stack(out)
+
+    first = rollout(3)
+    assert np.array_equal(first, rollout(3))
+    assert not np.array_equal(first, rollout(4))
+
+
+def test_real_starcraft2_backend():
+    try:
+        smac_envs.check_env_args("3m", "sc2")
+    except ValueError as e:
+        pytest.skip(f"StarCraft II is absent: {e}")
+    env = smac_envs.make_env("3m", "sc2", seed=0)
+    obs, state, avail = env.reset()
+    obs, state, avail, reward, terminated, truncated, won = env.step(np.flatnonzero(avail[0])[:1].repeat(env.n_agents))
+    assert obs.shape == (env.n_agents, env.obs_dim) and avail.shape == (env.n_agents, env.act_dim)
+    env.close()
+
+
 @pytest.mark.parametrize("map_name,backend,message", [
     ("MMM", "smax", "MMM needs a medivac, which SMAX lacks; use --backend sc2"),
     ("4s4z", "smax", "unknown --map-name '4s4z' for smax; choose from"),
@@ -239,15 +267,15 @@ def test_discrete_counterfactual_advantage_on_hand_built_model(default, expected
 
 # --- the script as a user runs it --------------------------------------------------------------------------------
 def run_script(tmp_path, *flags):
-    return subprocess.run([sys.executable, os.path.join(ROOT, "macd_smac.py"), "--runs-dir", str(tmp_path), *flags],
-                          capture_output=True, text=True, cwd=ROOT, timeout=900)
+    return subprocess.run([sys.executable, os.path.join(ROOT, "macd_smac.py"), "--runs-dir", str(tmp_path / "runs"),
+                           *flags], capture_output=True, text=True, cwd=ROOT, timeout=900)
 
 
 @pytest.mark.parametrize("extra", [[], ["--default-action", "noop", "--cf-horizon", "0"]])
 def test_smoke_run_writes_win_rates(tmp_path, extra):
     out = run_script(tmp_path, *TINY_FLAGS, *extra)
     assert out.returncode == 0, out.stderr[-3000:]
-    (run_dir,) = tmp_path.iterdir()
+    (run_dir,) = (tmp_path / "runs").iterdir()
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     episodes = [r for r in rows if "charts/episodic_return" in r]
     assert episodes and all(0.0 <= r["charts/win_rate"] <= 1.0 and r["charts/battle_won"] in (0.0, 1.0) for r in episodes)
@@ -260,8 +288,10 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
 @pytest.mark.parametrize("flags,message", [
     (["--map-name", "MMM"], "MMM needs a medivac"),
     (["--cf-horizon", "-2"], "--cf-horizon must be >= 0"),
+    (["--map-name", "3m", "--backend", "sc2"], "the sc2 backend needs"),
+    (["--default-action", "first"], "--default-action"),
 ])
 def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
     out = run_script(tmp_path, *flags)
     assert out.returncode != 0 and message in out.stderr and "Traceback" not in out.stderr
-    assert list(tmp_path.iterdir()) == []
+    assert not (tmp_path / "runs").exists()
