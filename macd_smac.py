@@ -111,6 +111,9 @@ class Args:
     """initial entropy bonus (authors' code)"""
     ent_decay: float = 0.99998
     """entropy bonus multiplied by this after every actor update (authors' code)"""
+    adv_norm: Literal["std", "return-range"] = "std"
+    """scale of the Eq. 9 advantages (paper silent): "std" as the authors' code; "return-range" as DreamerV3,
+    max(1, P95 - P5 of the Eq. 8 targets), which does not magnify near-zero advantages (README, Measurements)"""
     critic_ema: float = 0.02
     """fraction of the slow target critic moved towards the critic after each update (authors' code)"""
 
@@ -614,6 +617,15 @@ class Learner:
         return {"losses/actor": pg_loss.item(), "losses/critic": v_loss.item(), "losses/entropy": ent.item(),
                 "losses/clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item()}
 
+    def advantage_scale(self, adv, targets) -> float:
+        """What the Eq. 9 advantages are divided by before Eq. 12 (the paper is silent). Both are pure scales, so an
+        agent without effect keeps exactly zero. "std": their std, as the authors' code (like MAMBA) standardises
+        them and tunes its entropy bonus to that. "return-range": max(1, P95 - P5) of the Eq. 8 targets of the batch
+        (DreamerV3 keeps an EMA of these percentiles), which leaves near-zero advantages near zero."""
+        if self.args.adv_norm == "std":
+            return adv.std().item() + 1e-8
+        return max(1.0, (torch.quantile(targets, 0.95) - torch.quantile(targets, 0.05)).item())
+
     def train_policy(self, replay: Replay, rng, times: dict):
         """Algorithm 1 lines 12-21."""
         logs = []
@@ -623,13 +635,12 @@ class Learner:
             for _ in range(self.args.ppo_epochs):
                 with timed(times, "counterfactual"):
                     adv = self.advantages(d)
-                # the authors' code (as MAMBA) standardises advantages, and its entropy bonus is tuned to that; a
-                # division by the std alone keeps an agent without effect at exactly zero
-                adv_std = adv.std()
+                scale = self.advantage_scale(adv, d["target"])
                 logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
                             | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
-                            | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv_std.item()})
-                adv = adv / (adv_std + 1e-8)
+                            | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item(),
+                               "charts/adv_scale": scale})
+                adv = adv / scale
                 with timed(times, "ppo"):
                     for mb in torch.randperm(len(adv), device=self.device).split(self.args.ppo_minibatch_size):
                         logs.append(self.ppo_update(d, adv, mb))
