@@ -1,5 +1,6 @@
 # MACD (Chai et al., AAMAS 2024) for continuous actions on Multi-Agent MuJoCo; README.md, section "macd_mamujoco.py".
 import json
+import math
 import os
 import random
 import shlex
@@ -75,11 +76,33 @@ class Args:
     """PPO epochs per imagination epoch, each with freshly computed Eq. 9 advantages (Algorithm 1 line 16)"""
     ppo_minibatch_size: int = 2000
     """imagined states per PPO minibatch (authors' code)"""
-    cf_batch_size: int = 512
-    """start states per batched counterfactual rollout (x N+1 branches); bounds memory only"""
+    cf_batch_size: int = 1536
+    """branch rollouts per batched counterfactual rollout (start states x branches per start state); bounds memory
+    only (1536 = 512 HalfCheetah 2x3 start states x 3 branches, 2x faster here than 4800, README Measurements)"""
     cf_horizon: int = 8
     """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best). 0 = critic only: A_i = V(x'_1) - V(x'_1 with d
     for agent i) after one imagined transition, no reward term"""
+
+    # --- ablations of Sec. 4.2 (defaults: MACD as the paper defines it) ---
+    credit: Literal["macd", "rmco", "coma", "shapley"] = "macd"
+    """credit assignment: macd = Eq. 9; rmco = G_t - V(x_t) for every agent, no counterfactual rollouts (MACD-RMCO);
+    coma = Eq. 2 with the world model's Q(.; H_c) (MACD-COMA); shapley = Eq. 3-4 with it (MACD-Shapley)"""
+    coma_samples: int = 8
+    """MACD-COMA with continuous actions: draws a'_i ~ pi_i estimating the expectation of Eq. 2 (paper silent)"""
+    shapley_exact_max: int = 6
+    """MACD-Shapley sums Eq. 4 over all 2^N coalitions while N <= this; beyond it, a Monte-Carlo estimate"""
+    shapley_samples: int = 16
+    """agent orderings of the Monte-Carlo Shapley estimate (paper silent; at most 2 + 16 (N-1) branches)"""
+    world_model: Literal["cide", "dide"] = "cide"
+    """cide: the centralized global-state predictor p(s_t | x_t) (Sec. 3.1); dide: per-agent local-observation
+    predictors p(o_{i,t} | x_{i,t}) instead (MACD-DIDE, Sec. 4.2); reward and continuation stay centralized"""
+    state_error_episodes: int = 0
+    """after training, Fig. 5b over this many real episodes (paper: 256): global-state prediction error against the
+    imagination horizon, to state_error.csv and state_error.png in the run directory (0: off)"""
+    state_error_horizon: int = 50
+    """imagination steps of the Fig. 5b diagnostic (Fig. 5: up to 50)"""
+    state_error_context: int = 15
+    """real steps the posterior filters before the imagined ones start (Fig. 5a: 15)"""
 
     # --- losses and optimisation ---
     gamma: float = 0.99
@@ -151,9 +174,10 @@ def check_args(args: Args) -> None:
     check_env_args(args.scenario, args.agent_conf, args.agent_obsk)
     positive = ["total_timesteps", "max_episode_steps", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
                 "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups",
-                "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers"]
+                "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers",
+                "coma_samples", "shapley_samples", "state_error_horizon", "state_error_context"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
-                    "eval_interval", "eval_episodes"]
+                    "eval_interval", "eval_episodes", "shapley_exact_max", "state_error_episodes"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -271,11 +295,12 @@ class AgentTransformer(nn.Module):
 class WorldModel(nn.Module):
     """Shapes: (B, N, .) per step, (T, B, N, .) per sequence; x_{i,t} = [h_{i,t}, z_{i,t}] with z flattened."""
 
-    def __init__(self, args: Args, n_agents: int, obs_dim: int, act_dim: int, state_dim: int):
+    def __init__(self, args: Args, env):
         super().__init__()
         H, S, C = args.hidden_dim, args.stoch_groups, args.stoch_classes
+        n_agents, obs_dim, act_dim = env.n_agents, env.obs_dim, env.act_dim
         self.n_agents, self.deter_dim, self.groups, self.classes = n_agents, args.deter_dim, S, C
-        self.unimix = args.unimix
+        self.unimix, self.world_model = args.unimix, args.world_model
         self.x_dim = args.deter_dim + S * C
         self.encoder = mlp(obs_dim + n_agents, H, H, args.mlp_layers)  # per-agent embedding of o_{i,t}
         self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim)
@@ -283,7 +308,14 @@ class WorldModel(nn.Module):
         self.prior_net = mlp(args.deter_dim, S * C, H, 1)
         self.post_net = mlp(args.deter_dim + H, S * C, H, 1)
         self.trunk = AgentTransformer(self.x_dim, n_agents, H, args.pred_layers, args.heads, args.ff_dim)
-        self.state_head = mlp(H, state_dim, H, args.mlp_layers)
+        if args.world_model == "cide":  # the centralized global-state predictor p(s_t | x_t) (Sec. 3.1)
+            self.state_head = mlp(H, env.state_dim, H, args.mlp_layers)
+        else:  # MACD-DIDE (Sec. 4.2): local-observation predictors p(o_{i,t} | x_{i,t}), shared by the agents
+            self.obs_head = mlp(self.x_dim + n_agents, obs_dim, H, args.mlp_layers)
+            self.register_buffer("obs_mask", torch.as_tensor(env.obs_mask))
+            if env.obs_index is not None:  # predicted observations -> state: mean over the agents that see an entry
+                where = F.one_hot(torch.as_tensor(env.obs_index + 1), env.state_dim + 1)[..., 1:].flatten(0, 1).float()
+                self.register_buffer("obs_to_state", where / where.sum(0).clamp(min=1))
         self.reward_head = mlp(H, args.twohot_bins, H, args.mlp_layers, zero_out=True)
         self.cont_head = mlp(H, 1, H, args.mlp_layers)
         self.twohot = TwoHot(args.twohot_bins, args.twohot_range)
@@ -345,22 +377,33 @@ class WorldModel(nn.Module):
         f = self.features(h, z)
         return self.twohot.decode(self.reward_head(f)), torch.sigmoid(self.cont_head(f)).squeeze(-1)
 
+    def predict_state(self, h, z):
+        """The global state s_t predicted from x_t (Fig. 5b): CIDE's state predictor, or DIDE's predicted local
+        observations mapped onto the state entries they copy."""
+        if self.world_model == "cide":
+            return symexp(self.state_head(self.features(h, z)))
+        return symexp(self.obs_head(with_agent_id(torch.cat([h, z], -1)))).flatten(-2) @ self.obs_to_state
+
     def loss(self, batch, args: Args):
         """Eq. 5/6: L_pred + beta_dyn L_dyn + beta_rep L_rep, averaged over (T, B)."""
         h, z, prior, post = self.observe(batch["obs"], batch["prev_act"], batch["first"])
         f = self.features(h, z)
         kl_dyn, kl_rep = kl_losses(post, prior, args.free_nats)  # (T, B, N)
-        losses = {
-            # -ln p(s_t | x_t): unit Gaussian in symlog space
-            "pred_state": 0.5 * (self.state_head(f) - symlog(batch["state"])).pow(2).sum(-1).mean(),
+        if self.world_model == "cide":  # -ln p(s_t | x_t): unit Gaussian in symlog space
+            pred = {"pred_state": 0.5 * (self.state_head(f) - symlog(batch["state"])).pow(2).sum(-1).mean()}
+        else:  # -sum_i ln p(o_{i,t} | x_{i,t}), the same Gaussian, padded entries left out
+            err = self.obs_head(with_agent_id(torch.cat([h, z], -1))) - symlog(batch["obs"])
+            pred = {"pred_obs": 0.5 * (err.pow(2) * self.obs_mask).sum((-2, -1)).mean()}
+        losses = pred | {
             "pred_reward": self.twohot.loss(self.reward_head(f), batch["reward"]).mean(),
             "pred_cont": F.binary_cross_entropy_with_logits(self.cont_head(f).squeeze(-1), batch["cont"]),
             # the joint latent is a product over agents, so its KL is the sum of the agents' KLs
             "dyn": kl_dyn.sum(-1).mean(),
             "rep": kl_rep.sum(-1).mean(),
         }
-        scales = {"pred_state": 1.0, "pred_reward": 1.0, "pred_cont": 1.0, "dyn": args.beta_dyn, "rep": args.beta_rep}
-        assert losses.keys() == scales.keys()
+        scales = {"pred_state": 1.0, "pred_obs": 1.0, "pred_reward": 1.0, "pred_cont": 1.0, "dyn": args.beta_dyn,
+                  "rep": args.beta_rep}
+        assert losses.keys() <= scales.keys()
         return sum(scales[k] * v for k, v in losses.items()), losses
 
 
@@ -439,42 +482,88 @@ def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int):
     return {k: torch.stack(v) for k, v in out.items()}
 
 
-def branch_actions(a, default_action):
-    """(B, N, A) joint actions -> (B, N+1, N, A): branch 0 is a, branch i+1 is a with agent i's action set to d."""
-    n = a.shape[1]
-    branches = a.unsqueeze(1).repeat(1, n + 1, 1, 1)
-    idx = torch.arange(n, device=a.device)
-    branches[:, idx + 1, idx] = default_action
-    return branches
-
-
 @torch.inference_mode()
-def counterfactual_q(wm: WorldModel, actor: Actor, critic: Critic, h, z, a, cf_horizon: int, gamma: float,
-                     default_action=0.0):
-    """Q(x_t, a; H_c) of Eq. 9 for the N+1 branches of every start state, as one batched rollout.
-    h, z, a: (B, N, .). Returns (B, N+1): column 0 the factual Q, column i+1 the Q with agent i's first action d.
-    All branches of a start state share their random numbers (latent samples, action noise), so an agent whose
-    action changes nothing gets exactly zero advantage."""
-    B, N = a.shape[:2]
-    fold = lambda t: t.unsqueeze(1).expand(B, N + 1, *t.shape[1:]).reshape(B * (N + 1), *t.shape[1:])
-    h, z, act = fold(h), fold(z), branch_actions(a, default_action).flatten(0, 1)
-    q = torch.zeros(B * (N + 1), device=a.device)
+def counterfactual_q(wm: WorldModel, actor: Actor, critic: Critic, h, z, first, cf_horizon: int, gamma: float):
+    """Q(x_t, first; H_c) of Eq. 9 for the K branches of every start state, as one batched rollout: each branch
+    takes its own first joint action, then the current policy. h, z: (B, N, .); first: (B, K, N, A). Returns (B, K).
+    All branches of a start state share their random numbers (latent samples, action noise), so a first action that
+    changes nothing changes Q by nothing but the float rounding of batched matrix products (about 1e-7)."""
+    B, K, N, A = first.shape
+    fold = lambda t: t.unsqueeze(1).expand(B, K, *t.shape[1:]).reshape(B * K, *t.shape[1:])
+    h, z, act = fold(h), fold(z), first.flatten(0, 1)
+    q = torch.zeros(B * K, device=first.device)
     disc = torch.ones_like(q)
     for k in range(max(cf_horizon, 1)):  # H_c = 0: one transition, then the critic alone
-        uniform = fold(torch.rand(B, N, wm.groups, wm.classes, device=a.device))
+        uniform = fold(torch.rand(B, N, wm.groups, wm.classes, device=first.device))
         h, z = wm.img_step(h, z, act, uniform)
         if k < cf_horizon:
             r, c = wm.reward_cont(h, z)
             q, disc = q + disc * r, disc * gamma * c
         if k + 1 < cf_horizon:
-            noise = fold(torch.randn(B, N, a.shape[-1], device=a.device))
+            noise = fold(torch.randn(B, N, A, device=first.device))
             act = actor.sample(torch.cat([h, z], -1), noise)[0]
-    return (q + disc * critic.value(h, z)).view(B, N + 1)
+    return (q + disc * critic.value(h, z)).view(B, K)
 
 
-def counterfactual_advantage(q):
-    """Eq. 9: A_i = Q(x_t, a_t; H_c) - Q(x_t, {d, a_-i,t}; H_c). q: (B, N+1) -> (B, N)."""
-    return q[:, :1] - q[:, 1:]
+# Every credit rule is a set of K branches per start state and, for each agent i, P pairs of branches (plus, minus)
+# with weights: A_i = sum_p w_ip (Q[plus_ip] - Q[minus_ip]). Differences come first, so an agent whose branches
+# have equal values gets exactly 0 under every rule.
+def credit_advantage(q, plus, minus, weight):
+    """q: (B, K) branch values; plus, minus: (N, P) branch indices; weight: (N, P) or (B, N, P). Returns (B, N)."""
+    return (weight * (q[:, plus] - q[:, minus])).sum(-1)
+
+
+def coalition_actions(a, masks, default_action):
+    """Eq. 3: joint actions a (B, N, A), coalitions masks (K, N) -> (B, K, N, A), agents outside a coalition play d
+    (a scalar or an (A,) vector)."""
+    return torch.where(masks[:, :, None], a[:, None], torch.as_tensor(default_action, device=a.device))
+
+
+def macd_coalitions(n: int):
+    """Eq. 9: branch 0 is everybody (a_t), branch i+1 all but agent i ({d, a_-i,t}); A_i = Q_0 - Q_{i+1}."""
+    masks = torch.ones(n + 1, n, dtype=torch.bool)
+    masks[torch.arange(n) + 1, torch.arange(n)] = False
+    return masks, torch.zeros(n, 1, dtype=torch.long), torch.arange(1, n + 1).view(n, 1), torch.ones(n, 1)
+
+
+def shapley_coalitions(n: int, exact_max: int, samples: int):
+    """Eq. 4: A_i = sum over coalitions c without i of |c|! (n - |c| - 1)! / n! (Q(c + i) - Q(c)), exact over all
+    2^n coalitions while n <= exact_max. Beyond, the Monte-Carlo estimate: the mean over `samples` random orderings
+    of i's marginal contribution to the agents before it, whose expectation is Eq. 4. Coalitions are bit codes."""
+    if n <= exact_max:
+        size = lambda c: bin(c).count("1")
+        pairs = [[(c | 1 << i, c, math.factorial(size(c)) * math.factorial(n - size(c) - 1) / math.factorial(n))
+                  for c in range(2 ** n) if not c >> i & 1] for i in range(n)]
+    else:
+        pairs = [[] for _ in range(n)]
+        for _ in range(samples):
+            before = 0
+            for i in torch.randperm(n).tolist():
+                pairs[i].append((before | 1 << i, before, 1 / samples))
+                before |= 1 << i
+    codes = sorted({c for row in pairs for pair in row for c in pair[:2]})
+    index = {c: k for k, c in enumerate(codes)}
+    masks = torch.tensor([[bool(c >> j & 1) for j in range(n)] for c in codes])
+    plus, minus = ([[index[pair[side]] for pair in row] for row in pairs] for side in (0, 1))
+    return masks, torch.tensor(plus), torch.tensor(minus), torch.tensor([[pair[2] for pair in row] for row in pairs])
+
+
+def coma_actions(a, alternatives):
+    """Eq. 2: a (B, N, A), alternatives (B, N, P, A) -> (B, 1 + N P, N, A) first actions: branch 0 is a_t, branch
+    1 + i P + p is {alternatives[:, i, p], a_-i,t}; pairs A_i = sum_p w_ip (Q_0 - Q_{1+iP+p}) with sum_p w_ip = 1."""
+    B, N, P, _ = alternatives.shape
+    rows = a[:, None, None].repeat(1, N, P, 1, 1)  # (B, N, P, N, A)
+    idx = torch.arange(N, device=a.device)
+    rows[:, idx, :, idx] = alternatives.transpose(0, 1)
+    minus = 1 + torch.arange(N * P, device=a.device).view(N, P)
+    return torch.cat([a[:, None], rows.flatten(1, 2)], 1), torch.zeros_like(minus), minus
+
+
+@torch.inference_mode()
+def coma_alternatives(actor: Actor, x, samples: int):
+    """Continuous Eq. 2: `samples` draws a'_i ~ pi_i(. | x_i) per agent (B, N, P, A), each of weight 1 / P."""
+    draws = actor.sample(x.unsqueeze(1).expand(-1, samples, -1, -1))[0]  # (B, P, N, A)
+    return draws.transpose(1, 2), torch.full((*x.shape[:2], samples), 1 / samples, device=x.device)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -530,7 +619,7 @@ class Learner:
     def __init__(self, args: Args, env, device):
         self.args, self.device = args, device
         N, A = env.n_agents, env.act_dim
-        self.wm = WorldModel(args, N, env.obs_dim, A, env.state_dim).to(device)
+        self.wm = WorldModel(args, env).to(device)
         self.actor = Actor(args, self.wm.x_dim, N, env.act_low, env.act_high, env.act_mask).to(device)
         self.critic = Critic(args, self.wm.x_dim, N).to(device)
         self.slow_critic = Critic(args, self.wm.x_dim, N).to(device)
@@ -541,6 +630,7 @@ class Learner:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=args.critic_lr)
         self.ent_coef = args.ent_coef
         self.default_action = 0.0  # d of Eq. 9: the zero vector (Sec. 3.2)
+        self.coma_width = args.coma_samples  # P: alternatives a'_i per agent in Eq. 2
 
     def step(self, opt, params, loss):
         opt.zero_grad(set_to_none=True)
@@ -575,11 +665,31 @@ class Learner:
         return {k: traj[k][:H].flatten(0, 1).clone() for k in ("h", "z", "a", "u", "logp", "target", "weight")}
 
     def advantages(self, d):
-        """Algorithm 1 line 17: Eq. 9 for every imagined state with the up-to-date policy, in chunks of start states."""
-        chunks = zip(*(d[k].split(self.args.cf_batch_size) for k in ("h", "z", "a")))
-        q = torch.cat([counterfactual_q(self.wm, self.actor, self.slow_critic, h, z, a, self.args.cf_horizon,
-                                        self.args.gamma, self.default_action) for h, z, a in chunks])
-        return counterfactual_advantage(q).clone()
+        """Algorithm 1 line 17: the --credit rule's advantages (H*B, N) for every imagined state with the up-to-date
+        policy, as batched branch rollouts of at most cf_batch_size; also returns the number of branch rollouts."""
+        args, N = self.args, d["a"].shape[1]
+        if args.credit == "rmco":  # MACD-RMCO: the conventional PPO advantage G_t - V(x_t), the same for every agent
+            with torch.inference_mode():
+                adv = d["target"] - self.slow_critic.value(d["h"], d["z"])
+            return adv[:, None].expand(-1, N).clone(), 0
+        if args.credit == "coma":
+            coalitions, branches = None, 1 + N * self.coma_width
+        else:
+            coalitions = macd_coalitions(N) if args.credit == "macd" else shapley_coalitions(
+                N, args.shapley_exact_max, args.shapley_samples)
+            coalitions = [t.to(self.device) for t in coalitions]
+            branches = len(coalitions[0])
+        out = []
+        for h, z, a in zip(*(d[k].split(max(1, args.cf_batch_size // branches)) for k in ("h", "z", "a"))):
+            if coalitions is None:  # Eq. 2
+                alternatives, weight = coma_alternatives(self.actor, torch.cat([h, z], -1), self.coma_width)
+                first, plus, minus = coma_actions(a, alternatives)
+            else:  # Eq. 9 or Eq. 4
+                masks, plus, minus, weight = coalitions
+                first = coalition_actions(a, masks, self.default_action)
+            q = counterfactual_q(self.wm, self.actor, self.slow_critic, h, z, first, args.cf_horizon, args.gamma)
+            out.append(credit_advantage(q, plus, minus, weight))
+        return torch.cat(out).clone(), len(d["a"]) * branches
 
     def ppo_update(self, d, adv, mb):
         """Algorithm 1 lines 18-19 on one minibatch: actor by Eq. 12 plus the entropy bonus, critic by Eq. 8."""
@@ -608,13 +718,14 @@ class Learner:
 
     def train_policy(self, replay: Replay, rng, times: dict):
         """Algorithm 1 lines 12-21."""
-        logs = []
+        logs, rollouts = [], 0
         for _ in range(self.args.imag_epochs):
             with timed(times, "imagination"):
                 d = self.imagination_batch(replay, rng)
             for _ in range(self.args.ppo_epochs):
                 with timed(times, "counterfactual"):
-                    adv = self.advantages(d)
+                    adv, n = self.advantages(d)
+                rollouts += n
                 scale = self.advantage_scale(adv, d["target"])
                 logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
                             | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
@@ -624,7 +735,7 @@ class Learner:
                 with timed(times, "ppo"):
                     for mb in torch.randperm(len(adv), device=self.device).split(self.args.ppo_minibatch_size):
                         logs.append(self.ppo_update(d, adv, mb))
-        return logs
+        return logs + [{"credit/branch_rollouts": rollouts}]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -641,19 +752,73 @@ def policy_step(wm: WorldModel, actor: Actor, h, z, obs, prev_act, first: float,
     return h, z, action[0].cpu().numpy()
 
 
+def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_steps: int | None = None):
+    """One episode of the joint policy (its first max_steps steps at most), as arrays in the replay's layout:
+    step t holds o_t, s_t, a_{t-1}, r_t, first_t."""
+    obs, state = env.reset()
+    h, z = wm.initial(1, device)
+    prev_act, first, done = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0, False
+    ep = dict(obs=[obs], state=[state], prev_act=[prev_act], reward=[0.0], first=[1.0])
+    while not done and len(ep["obs"]) <= (max_steps or math.inf):
+        h, z, prev_act = policy_step(wm, actor, h, z, obs, prev_act, first, greedy)
+        obs, state, reward, terminated, truncated = env.step(prev_act)
+        first, done = 0.0, terminated or truncated
+        for k, v in zip(ep, (obs, state, prev_act, reward, first)):
+            ep[k].append(v)
+    return {k: np.asarray(v, np.float32) for k, v in ep.items()}
+
+
 def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device):
     """Mean team return of the greedy joint policy over `episodes` episodes of a separate environment."""
-    returns = []
-    for _ in range(episodes):
-        obs, _ = env.reset()
-        h, z = wm.initial(1, device)
-        prev_act, first, done, ep_return = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0, False, 0.0
-        while not done:
-            h, z, prev_act = policy_step(wm, actor, h, z, obs, prev_act, first, greedy=True)
-            obs, _, reward, terminated, truncated = env.step(prev_act)
-            first, done, ep_return = 0.0, terminated or truncated, ep_return + reward
-        returns.append(ep_return)
+    returns = [run_episode(env, wm, actor, device, greedy=True)["reward"].sum() for _ in range(episodes)]
     return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_return_std": float(np.std(returns))}
+
+
+@torch.inference_mode()
+def state_error(env, wm: WorldModel, actor: Actor, args: Args, rng, device):
+    """Fig. 5b: in each of state_error_episodes real episodes of the current policy, from a random t0 the posterior
+    over the `context` real steps t0-context..t0-1, then the prior rolled with the real actions a_{t0-1}, a_t0, ...:
+    the squared error of the predicted global state (mean over its entries) k = 1..horizon steps after the last
+    posterior. Returns (episodes, horizon), NaN where an episode ended earlier."""
+    context, horizon = args.state_error_context, args.state_error_horizon
+    errors = np.full((args.state_error_episodes, horizon), np.nan)
+    for e in range(args.state_error_episodes):
+        t0 = int(rng.integers(context, max(context, env.max_steps - horizon + 1) + 1))
+        ep = run_episode(env, wm, actor, device, greedy=False, max_steps=t0 + horizon - 1)
+        steps = len(ep["obs"]) - 1
+        if steps < t0 + horizon - 1:  # the episode ended earlier: a start within it instead
+            t0 = int(rng.integers(context, max(context, steps - horizon + 1) + 1))
+        if steps < t0:  # shorter than the context: no prediction to score
+            continue
+        ep = {k: torch.as_tensor(ep[k], device=device)[:, None] for k in ("obs", "state", "prev_act", "first")}
+        h, z = (x[-1] for x in wm.observe(ep["obs"][t0 - context:t0], ep["prev_act"][t0 - context:t0],
+                                          ep["first"][t0 - context:t0])[:2])
+        for k in range(min(horizon, len(ep["obs"]) - t0)):  # a_{t0+k-1} -> x_{t0+k}, k + 1 steps after x_{t0-1}
+            h, z = wm.img_step(h, z, ep["prev_act"][t0 + k])
+            errors[e, k] = (wm.predict_state(h, z) - ep["state"][t0 + k]).pow(2).mean().item()
+    return errors
+
+
+def write_state_error(run_dir: str, errors, label: str):
+    """Fig. 5b's curve: mean and 95% confidence interval over episodes of the error at each horizon, as
+    state_error.csv and state_error.png."""
+    n = (~np.isnan(errors)).sum(0)
+    mean, ci = np.nanmean(errors, 0), 1.96 * np.nanstd(errors, 0) / np.sqrt(np.maximum(n, 1))
+    with open(os.path.join(run_dir, "state_error.csv"), "w") as f:
+        f.write("horizon,mse,ci95,episodes\n")
+        f.writelines(f"{k + 1},{mean[k]:.6g},{ci[k]:.6g},{n[k]}\n" for k in range(len(mean)))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.errorbar(np.arange(1, len(mean) + 1), mean, yerr=ci, capsize=2, label=label)
+    ax.set(xlabel="imagination horizon", ylabel="global-state MSE", title="Fig. 5b")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(os.path.join(run_dir, "state_error.png"), dpi=120)
+    plt.close(fig)
 
 
 @contextmanager
@@ -676,6 +841,9 @@ if __name__ == "__main__":
         check_args(args)
         env = MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
         eval_env = MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
+        if args.world_model == "dide" and args.state_error_episodes and env.obs_index is None:
+            raise ValueError(f"--state-error-episodes with --world-model dide needs a map from local observations to "
+                             f"the global state, which {args.scenario} lacks; use it with cide")
     except ValueError as e:
         sys.exit(f"error: {e}")
     run_name = f"{args.scenario}_{args.agent_conf}__{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -749,6 +917,8 @@ if __name__ == "__main__":
         if args.eval_interval and global_step % args.eval_interval == 0:
             log(global_step, evaluate(eval_env, wm, actor, args.eval_episodes, device))
     progress.close()
+    if args.state_error_episodes:
+        write_state_error(run_dir, state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
     env.close()
     eval_env.close()
     metrics_file.close()

@@ -19,55 +19,60 @@ import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-if len(sys.argv) < 2 or sys.argv[1] not in ("macd_mamujoco", "macd_smac"):
-    sys.exit("usage: python benchmarks/time_iteration.py {macd_mamujoco,macd_smac} [flags of that script]")
-macd = importlib.import_module(sys.argv[1])
-args = tyro.cli(macd.Args, args=sys.argv[2:])
-try:
-    macd.check_args(args)
-except ValueError as e:
-    sys.exit(f"error: {e}")
-torch.manual_seed(args.seed)
-rng = np.random.default_rng(args.seed)
-discrete = sys.argv[1] == "macd_smac"
-if discrete:
-    env = macd.make_env(args.map_name, args.backend, args.seed)
-else:
-    env = macd.MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
+
+def fill_replay(macd, args, env, rng):
+    """A replay buffer with max(--learning-starts, --seq-len) steps of uniformly random (available) actions; returns
+    it and the env steps per second of that collection."""
+    discrete = hasattr(env, "noop_action")
+
+    def random_action(avail):
+        if discrete:
+            return np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
+        return rng.uniform(env.act_low, env.act_high).astype(np.float32) * env.act_mask
+
+    replay = macd.Replay(args.buffer_size, env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
+    zero = np.zeros((env.n_agents, env.act_dim), np.float32)
+    first_step = dict(prev_act=zero, reward=0.0, cont=1.0, first=1.0)
+    obs, state, *avail = env.reset() if discrete else env.reset(seed=args.seed)
+    replay.add(obs=obs, state=state, **first_step, **({"avail": avail[0]} if discrete else {}))
+    t0 = time.perf_counter()
+    for _ in range(max(args.learning_starts, args.seq_len)):
+        action = random_action(avail[0] if discrete else None)
+        out = env.step(action.argmax(-1) if discrete else action)
+        obs, state, reward, terminated, truncated = (out[0], out[1], *out[3:6]) if discrete else out
+        avail = [out[2]] if discrete else []
+        replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated), first=0.0,
+                   **({"avail": avail[0]} if discrete else {}))
+        if terminated or truncated:
+            obs, state, *avail = env.reset() if discrete else env.reset()
+            replay.add(obs=obs, state=state, **first_step, **({"avail": avail[0]} if discrete else {}))
+    return replay, replay.size / (time.perf_counter() - t0)
 
 
-def random_action(avail):
-    if discrete:
-        return np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
-    return rng.uniform(env.act_low, env.act_high).astype(np.float32) * env.act_mask
-
-
-replay = macd.Replay(args.buffer_size, env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
-zero = np.zeros((env.n_agents, env.act_dim), np.float32)
-first_step = dict(prev_act=zero, reward=0.0, cont=1.0, first=1.0)
-obs, state, *avail = env.reset() if discrete else env.reset(seed=args.seed)
-replay.add(obs=obs, state=state, **first_step, **({"avail": avail[0]} if discrete else {}))
-t0 = time.perf_counter()
-for _ in range(max(args.learning_starts, args.seq_len)):
-    action = random_action(avail[0] if discrete else None)
-    out = env.step(action.argmax(-1) if discrete else action)
-    obs, state, reward, terminated, truncated = (out[0], out[1], *out[3:6]) if discrete else out
-    avail = [out[2]] if discrete else []
-    replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated), first=0.0,
-               **({"avail": avail[0]} if discrete else {}))
-    if terminated or truncated:
-        obs, state, *avail = env.reset() if discrete else env.reset()
-        replay.add(obs=obs, state=state, **first_step, **({"avail": avail[0]} if discrete else {}))
-collect_s = time.perf_counter() - t0
-
-learner = macd.Learner(args, env, torch.device("cuda" if args.cuda else "cpu"))
-times = {}
-with macd.timed(times, "model"):
-    learner.train_model(replay, rng)
-learner.train_policy(replay, rng, times)
-total = sum(times.values())
-print(f"{sys.argv[1]} {' '.join(sys.argv[2:])}  (torch {torch.__version__}, {torch.get_num_threads()} threads)")
-print(f"random-action collection: {replay.size / collect_s:.0f} env steps/s")
-for phase, s in times.items():
-    print(f"{phase:>15}: {s:8.1f} s  {100 * s / total:5.1f} %")
-print(f"{'iteration':>15}: {total:8.1f} s   peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")
+if __name__ == "__main__":
+    if len(sys.argv) < 2 or sys.argv[1] not in ("macd_mamujoco", "macd_smac"):
+        sys.exit("usage: python benchmarks/time_iteration.py {macd_mamujoco,macd_smac} [flags of that script]")
+    macd = importlib.import_module(sys.argv[1])
+    args = tyro.cli(macd.Args, args=sys.argv[2:])
+    try:
+        macd.check_args(args)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    if sys.argv[1] == "macd_smac":
+        env = macd.make_env(args.map_name, args.backend, args.seed)
+    else:
+        env = macd.MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
+    replay, collect_sps = fill_replay(macd, args, env, rng)
+    learner = macd.Learner(args, env, torch.device("cuda" if args.cuda else "cpu"))
+    times = {}
+    with macd.timed(times, "model"):
+        learner.train_model(replay, rng)
+    learner.train_policy(replay, rng, times)
+    total = sum(times.values())
+    print(f"{sys.argv[1]} {' '.join(sys.argv[2:])}  (torch {torch.__version__}, {torch.get_num_threads()} threads)")
+    print(f"random-action collection: {collect_sps:.0f} env steps/s")
+    for phase, s in times.items():
+        print(f"{phase:>15}: {s:8.1f} s  {100 * s / total:5.1f} %")
+    print(f"{'iteration':>15}: {total:8.1f} s   peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB")

@@ -1,7 +1,8 @@
 """Multi-Agent MuJoCo (gymnasium-robotics mamujoco_v1) as arrays with a fixed agent axis N.
 
 Observations are padded to the largest agent's size and actions to the largest agent's action size;
-`obs_mask` / `act_mask` (N, dim) mark the real entries. The team reward is the same for every agent
+`obs_mask` / `act_mask` (N, dim) mark the real entries, and `obs_index` (N, obs_dim) names the global-state entry
+behind each observation entry. The team reward is the same for every agent
 (REFERENCE.md section 3), so one scalar is returned.
 """
 import contextlib
@@ -22,7 +23,6 @@ AGENT_CONFS = {
     "Pusher": ["3p"],
     "Swimmer": ["2x1"],
     "Walker2d": ["2x3"],
-    "CoupledHalfCheetah": ["1p1"],
     "ManySegmentSwimmer": ["NxK, e.g. 10x2"],
     "ManySegmentAnt": ["NxK, e.g. 2x3"],
 }
@@ -30,6 +30,9 @@ AGENT_CONFS = {
 
 def check_env_args(scenario: str, agent_conf: str, agent_obsk: int) -> None:
     """Raise ValueError (one line, naming the valid choices) for a scenario or conf MaMuJoCo lacks."""
+    if scenario == "CoupledHalfCheetah":  # obsk.py indexes data.ten_J as a dense matrix, which mujoco 3 does not give
+        raise ValueError("CoupledHalfCheetah fails inside gymnasium-robotics 1.4.2 (IndexError in its tendon "
+                         "observation); choose another scenario")
     if scenario not in AGENT_CONFS:
         raise ValueError(f"unknown --scenario {scenario!r}; choose from {', '.join(AGENT_CONFS)}")
     ok = re.fullmatch(r"\d+x\d+", agent_conf) if scenario.startswith("ManySegment") else agent_conf in AGENT_CONFS[scenario]
@@ -52,6 +55,7 @@ class MaMuJoCo:
             self.env = mamujoco_v1.parallel_env(scenario, agent_conf, agent_obsk=agent_obsk,
                                                 max_episode_steps=max_episode_steps, render_mode=render_mode)
         self.agents = list(self.env.possible_agents)
+        self.max_steps = max_episode_steps
         self.n_agents = len(self.agents)
         obs_dims = [self.env.observation_space(a).shape[0] for a in self.agents]
         act_dims = [self.env.action_space(a).shape[0] for a in self.agents]
@@ -65,6 +69,15 @@ class MaMuJoCo:
             self.act_low[i, : act_dims[i]] = self.env.action_space(a).low
             self.act_high[i, : act_dims[i]] = self.env.action_space(a).high
         self._act_dims = act_dims
+        # obs_index[i, j]: the entry of the global state that agent i's observation entry j copies (-1: padding);
+        # gymnasium-robotics' observation factorization, used to map predicted observations onto the state (Fig. 5b).
+        # None where the scenario has none (Reacher, Pusher, CoupledHalfCheetah).
+        factorization = self.env.observation_factorization
+        self.obs_index = None
+        if isinstance(factorization, dict) and all(len(factorization[a]) == d for a, d in zip(self.agents, obs_dims)):
+            self.obs_index = np.full((self.n_agents, self.obs_dim), -1, np.int64)
+            for i, a in enumerate(self.agents):
+                self.obs_index[i, : obs_dims[i]] = factorization[a]
 
     def _obs(self, obs: dict) -> np.ndarray:
         out = np.zeros((self.n_agents, self.obs_dim), np.float32)
@@ -86,6 +99,17 @@ class MaMuJoCo:
         obs, rew, term, trunc, _ = self.env.step(acts)
         a0 = self.agents[0]
         return self._obs(obs), self.env.state().astype(np.float32), float(rew[a0]), bool(term[a0]), bool(trunc[a0])
+
+    def rng_state(self):
+        """The generator behind reset(): its state as plain data, for checkpoints."""
+        return self.env.single_agent_env.unwrapped.np_random.bit_generator.state
+
+    def set_rng_state(self, state):
+        self.env.single_agent_env.unwrapped.np_random.bit_generator.state = state
+
+    @property
+    def fps(self) -> float:
+        return self.env.single_agent_env.metadata["render_fps"]
 
     def render(self):
         return self.env.render()

@@ -89,9 +89,10 @@ class SMAX:
 
         self._reset, self._step = jax.jit(reset), jax.jit(step)
         self._split = jax.jit(lambda k: jax.random.split(k))
-        self._key = jax.random.PRNGKey(seed)
+        self._key, self._jnp = jax.random.PRNGKey(seed), jnp
         self._state = None
         self.obs_dim = env.observation_space(env.agents[0]).shape[0]
+        self.obs_mask, self.obs_index = np.ones((self.n_agents, self.obs_dim), np.float32), None  # no obs -> state map
         obs, state, _ = self.reset()  # compiles reset
         self.state_dim = state.shape[0]
         self.step(np.full(self.n_agents, self.noop_action))  # compiles step twice: SMAX has a weak-typed field
@@ -114,6 +115,13 @@ class SMAX:
         return (np.array(obs, np.float32), np.array(state, np.float32), np.array(avail, np.float32),
                 float(reward), terminated, truncated, bool(won))
 
+    def rng_state(self):
+        """The JAX key behind reset() and step(), as plain data, for checkpoints."""
+        return np.asarray(self._key).tolist()
+
+    def set_rng_state(self, state):
+        self._key = self._jnp.asarray(np.array(state, np.uint32))
+
     def close(self):
         pass
 
@@ -129,6 +137,7 @@ class StarCraft2:
         self.n_agents, self.n_actions = info["n_agents"], info["n_actions"]
         self.act_dim = self.n_actions  # actions enter the world model one-hot
         self.obs_dim, self.state_dim, self.max_steps = info["obs_shape"], info["state_shape"], info["episode_limit"]
+        self.obs_mask, self.obs_index = np.ones((self.n_agents, self.obs_dim), np.float32), None  # no obs -> state map
         self.noop_action = 0  # SMAC's no-op, available to dead units only; alive units use stop (1)
 
     def _arrays(self):
@@ -143,6 +152,13 @@ class StarCraft2:
         reward, ended, info = self.env.step([int(a) for a in actions])
         truncated = bool(info.get("episode_limit", False))
         return (*self._arrays(), float(reward), ended and not truncated, truncated, bool(info.get("battle_won", False)))
+
+    def rng_state(self):
+        """StarCraft II's own randomness cannot be saved: resumed sc2 runs are not bit-reproducible."""
+        return None
+
+    def set_rng_state(self, state):
+        pass
 
     def close(self):
         self.env.close()

@@ -8,14 +8,16 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+import torch.nn as nn
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from envs.mamujoco import MaMuJoCo  # noqa: E402
 from macd_mamujoco import (  # noqa: E402
-    Args, Learner, Replay, TwoHot, branch_actions, categorical_kl, counterfactual_advantage, counterfactual_q,
-    imagine, kl_losses, lambda_return, ppo_actor_loss, symexp, symlog,
+    Args, Learner, Replay, TwoHot, categorical_kl, coalition_actions, coma_actions, coma_alternatives,
+    counterfactual_q, credit_advantage, imagine, kl_losses, lambda_return, macd_coalitions, ppo_actor_loss,
+    shapley_coalitions, symexp, symlog,
 )
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
@@ -123,8 +125,8 @@ def test_shapes_through_world_model(scenario, conf, obsk, obs_dims, act_dims):
     pad = torch.as_tensor(env.act_mask) == 0  # padded action entries stay zero, inside the bounds otherwise
     assert (traj["a"][..., pad] == 0).all()
     assert (traj["a"].abs() <= torch.as_tensor(env.act_high) + 1e-6).all()
-    q = counterfactual_q(learner.wm, learner.actor, learner.critic, traj["h"][0], traj["z"][0], traj["a"][0], 3, 0.99)
-    assert q.shape == (B, N + 1) and counterfactual_advantage(q).shape == (B, N)
+    q, adv = macd_q(learner.wm, learner.actor, learner.critic, traj["h"][0], traj["z"][0], traj["a"][0], 3, 0.99)
+    assert q.shape == (B, N + 1) and adv.shape == (B, N)
 
 
 def test_padded_action_entries_do_not_enter_log_prob():
@@ -142,6 +144,13 @@ def test_padded_action_entries_do_not_enter_log_prob():
 
 
 # --- Eq. 9 on hand-built models --------------------------------------------------------------------------------
+def macd_q(wm, actor, critic, h, z, a, hc, gamma, default=0.0):
+    """Eq. 9's branch values Q (B, N+1) and advantages (B, N)."""
+    masks, plus, minus, weight = macd_coalitions(a.shape[1])
+    q = counterfactual_q(wm, actor, critic, h, z, coalition_actions(a, masks, default), hc, gamma)
+    return q, credit_advantage(q, plus, minus, weight)
+
+
 class HandWorld:
     """h_{i,t} holds agent i's last action; the reward after each transition is 2 * (agent 0's action) + 1; the
     continuation is `cont`. Agent 1's action changes nothing."""
@@ -179,9 +188,8 @@ def test_counterfactual_advantage_on_hand_built_model(hc, cont):
     gamma, a0 = 0.9, torch.tensor([0.3, -0.7])
     a = torch.stack([a0, torch.tensor([0.9, 0.1])], 1)[..., None]  # (B=2, N=2, A=1): agents 0 and 1
     h, z = torch.zeros(2, 2, 1), torch.zeros(2, 2, 1)
-    q = counterfactual_q(HandWorld(cont), HandActor(), HandCritic(lambda h: torch.full_like(h[:, 0, 0], 10.0)), h, z,
-                         a, hc, gamma)
-    adv = counterfactual_advantage(q)
+    q, adv = macd_q(HandWorld(cont), HandActor(), HandCritic(lambda h: torch.full_like(h[:, 0, 0], 10.0)), h, z, a,
+                    hc, gamma)
     # factual branch by hand: r_1 = 2 a0 + 1, then r = 2 * 0.5 + 1 = 2 from the policy, then gamma^Hc c^Hc V = 10
     d = gamma * cont
     by_hand = (2 * a0 + 1) + sum(d ** k * 2 for k in range(1, hc)) + d ** hc * 10
@@ -193,39 +201,149 @@ def test_counterfactual_advantage_on_hand_built_model(hc, cont):
 def test_counterfactual_horizon_zero_is_critic_only():
     a = torch.tensor([[[0.4], [0.9]]])
     h = z = torch.zeros(1, 2, 1)
-    q = counterfactual_q(HandWorld(), HandActor(), HandCritic(lambda h: 3 * h[:, 0, 0]), h, z, a, 0, 0.9)
+    q, adv = macd_q(HandWorld(), HandActor(), HandCritic(lambda h: 3 * h[:, 0, 0]), h, z, a, 0, 0.9)
     # no reward term: Q = V(x'_1), and V reads agent 0's first action only
     assert torch.allclose(q, torch.tensor([[1.2, 0.0, 1.2]]))
-    assert torch.equal(counterfactual_advantage(q), torch.tensor([[1.2, 0.0]]))
+    assert torch.equal(adv, torch.tensor([[1.2, 0.0]]))
 
 
-def test_branch_actions_replace_one_agent_by_default():
+def test_macd_branches_replace_one_agent_by_default():
     a = torch.arange(6.0).view(1, 3, 2) + 1
-    b = branch_actions(a, 0.0)
-    assert torch.equal(b[0, 0], a[0])
+    b = coalition_actions(a, macd_coalitions(3)[0], 0.0)
+    assert b.shape == (1, 4, 3, 2) and torch.equal(b[0, 0], a[0])
     for i in range(3):
         expected = a[0].clone()
         expected[i] = 0
         assert torch.equal(b[0, i + 1], expected)
 
 
-def test_shared_random_numbers_make_irrelevant_actions_exactly_zero():
-    """A real (random) world model whose communication block ignores actions: with the branches of a start state
-    sharing latent samples and action noise, every counterfactual advantage is exactly 0, though Q is stochastic."""
+# --- every credit rule on hand-built models with known answers ----------------------------------------------------
+class ActionWorld:
+    """The state after a transition is the joint action itself (h = a, (B, N, 1)), the reward is reward_fn of it;
+    with H_c = 1 and V = 0, Q(branch) = reward_fn(first joint action)."""
+    groups, classes = 1, 2
+
+    def __init__(self, reward_fn):
+        self.reward_fn = reward_fn
+
+    def img_step(self, h, z, a, uniform=None):
+        return a.clone(), z
+
+    def reward_cont(self, h, z):
+        return self.reward_fn(h[..., 0]), torch.ones(h.shape[0])
+
+
+class GaussianActor:
+    """pi_i = N(0.2, 0.5^2) for every agent."""
+
+    def sample(self, x, noise=None):
+        noise = torch.randn(*x.shape[:-1], 1) if noise is None else noise
+        return 0.2 + 0.5 * noise, noise, torch.zeros(x.shape[:-1])
+
+
+def rule_advantage(rule, reward_fn, a, samples=8, shapley_exact_max=6):
+    """The advantages (B, N) of `rule` with the first actions a (B, N, 1), d = 0, H_c = 1, V = 0."""
+    wm, actor, critic = ActionWorld(reward_fn), GaussianActor(), HandCritic(lambda h: torch.zeros(h.shape[0]))
+    B, N = a.shape[:2]
+    h = z = torch.zeros(B, N, 1)
+    if rule == "coma":
+        alternatives, weight = coma_alternatives(actor, torch.zeros(B, N, 1), samples)
+        first, plus, minus = coma_actions(a, alternatives)
+    else:
+        masks, plus, minus, weight = (macd_coalitions(N) if rule == "macd"
+                                      else shapley_coalitions(N, shapley_exact_max, samples))
+        first = coalition_actions(a, masks, 0.0)
+    return credit_advantage(counterfactual_q(wm, actor, critic, h, z, first, 1, 0.9), plus, minus, weight)
+
+
+A3 = torch.tensor([[[0.7], [-0.4], [1.3]], [[-1.1], [0.5], [0.9]]])  # (B=2, N=3, 1)
+TERMS = [lambda x: 3 * x, lambda x: x ** 2 + 1, lambda x: torch.sin(x)]  # f_i, with f_1(d) = f_1(0) = 1
+
+
+def additive(x):
+    return sum(f(x[:, i]) for i, f in enumerate(TERMS))
+
+
+@pytest.mark.parametrize("rule", ["macd", "shapley"])
+def test_additive_reward_macd_and_shapley_give_own_term_minus_default(rule):
+    expected = torch.stack([f(A3[:, i, 0]) - f(torch.tensor(0.0)) for i, f in enumerate(TERMS)], 1)
+    assert torch.allclose(rule_advantage(rule, additive, A3), expected, atol=1e-5)
+
+
+def test_additive_reward_coma_gives_own_term_minus_its_expectation():
+    # E f_i under N(0.2, 0.25): 3 * 0.2; 0.2^2 + 0.25 + 1; sin: exp(-0.25 / 2) sin(0.2)
+    expectation = torch.tensor([0.6, 1.29, math.exp(-0.125) * math.sin(0.2)])
+    expected = torch.stack([f(A3[:, i, 0]) for i, f in enumerate(TERMS)], 1) - expectation
+    torch.manual_seed(0)
+    assert torch.allclose(rule_advantage("coma", additive, A3, samples=20000), expected, atol=0.03)
+
+
+def both_act(x):  # the "AND" reward: 1 if agents 0 and 1 both act (a != d = 0); agent 2 changes nothing
+    return ((x[:, 0] != 0) & (x[:, 1] != 0)).float()
+
+
+@pytest.mark.parametrize("rule,expected", [("macd", [1.0, 1.0, 0.0]), ("shapley", [0.5, 0.5, 0.0])])
+def test_and_reward(rule, expected):
+    assert torch.allclose(rule_advantage(rule, both_act, A3), torch.tensor([expected, expected]))
+
+
+@pytest.mark.parametrize("rule", ["macd", "coma", "shapley"])
+def test_agent_without_effect_gets_exactly_zero(rule):
+    def reward(x):  # agent 2 changes nothing
+        return torch.exp(x[:, 0]) * x[:, 1] + 0.3 * x[:, 1] ** 3
+
+    torch.manual_seed(0)
+    adv = rule_advantage(rule, reward, A3, samples=7, shapley_exact_max=6 if rule != "shapley" else 2)
+    assert torch.equal(adv[:, 2], torch.zeros(2)) and (adv[:, :2] != 0).all()
+
+
+def test_shapley_exact_weights_and_monte_carlo_convergence():
+    masks, plus, minus, weight = shapley_coalitions(3, 6, 0)
+    assert len(masks) == 8  # all coalitions; agent 0: {} 1/3, {1} 1/6, {2} 1/6, {1, 2} 1/3
+    pairs = {tuple(masks[m].nonzero().flatten().tolist()): w.item() for m, w in zip(minus[0], weight[0])}
+    assert pairs == pytest.approx({(): 1 / 3, (1,): 1 / 6, (2,): 1 / 6, (1, 2): 1 / 3})
+    a = torch.tensor([[[0.8], [-0.6], [1.2], [0.4]]])
+
+    def reward(x):  # N = 4 with interactions
+        return x[:, 0] * x[:, 1] + torch.relu(x[:, 2] + x[:, 3]) * x[:, 0] + x[:, 1] * x[:, 2] * x[:, 3] + x[:, 3]
+
+    exact = rule_advantage("shapley", reward, a, shapley_exact_max=4)
+    # efficiency: the Shapley values add up to Q(everybody acts) - Q(nobody acts)
+    assert exact.sum().item() == pytest.approx((reward(a[..., 0]) - reward(torch.zeros(1, 4))).item(), abs=1e-5)
+    torch.manual_seed(0)
+    few = rule_advantage("shapley", reward, a, samples=20, shapley_exact_max=3)
+    many = rule_advantage("shapley", reward, a, samples=20000, shapley_exact_max=3)
+    assert not torch.allclose(few, exact, atol=1e-3)  # an estimate ...
+    assert torch.allclose(many, exact, atol=0.01)  # ... that converges to Eq. 4
+
+
+@pytest.mark.parametrize("credit", ["macd", "rmco", "coma", "shapley"])
+def test_every_rule_on_a_real_model_without_action_effects_is_zero(credit):
+    """A real (random) world model whose communication block ignores actions: every rule but RMCO (which does not
+    look at actions) gives 0 up to float rounding, though the rollouts are random (shared random numbers), and
+    RMCO gives every agent the same G_t - V(x_t). Chunks of 20 rollouts split the start states unevenly."""
     env = MaMuJoCo("HalfCheetah", "2x3", 0, max_episode_steps=5)
     torch.manual_seed(0)
-    args = Args(**TINY)
+    args = Args(**TINY, credit=credit, cf_horizon=3, coma_samples=3, cf_batch_size=20)
     learner = Learner(args, env, torch.device("cpu"))
     S = args.stoch_groups * args.stoch_classes
     with torch.no_grad():
-        learner.wm.comm.embed[0].weight[:, S:S + env.act_dim] = 0  # the actions' columns of g's input layer
-    h = torch.randn(16, 2, args.deter_dim)
-    z = learner.wm.sample(learner.wm.logits(torch.randn(16, 2, S)))
-    a = torch.rand(16, 2, 3) * 2 - 1
-    q1 = counterfactual_q(learner.wm, learner.actor, learner.critic, h, z, a, 4, 0.99)
-    q2 = counterfactual_q(learner.wm, learner.actor, learner.critic, h, z, a, 4, 0.99)
-    assert not torch.allclose(q1, q2)  # the rollouts are random ...
-    assert torch.equal(counterfactual_advantage(q1), torch.zeros(16, 2))  # ... but shared across branches
+        learner.wm.comm.embed[0].weight[:, S:S + env.act_dim] = 0
+        for head in (learner.wm.reward_head, learner.slow_critic.head):  # not the zero init: Q of order 1
+            nn.init.normal_(head[-1].weight, std=0.3)
+    d = dict(h=torch.randn(16, 2, args.deter_dim), z=learner.wm.sample(learner.wm.logits(torch.randn(16, 2, S))),
+             a=torch.rand(16, 2, 3) * 2 - 1, target=torch.randn(16))
+    adv, rollouts = learner.advantages(d)
+    assert adv.shape == (16, 2) and rollouts == 16 * {"macd": 3, "rmco": 0, "coma": 7, "shapley": 4}[credit]
+    if credit == "rmco":
+        assert torch.equal(adv[:, 0], adv[:, 1]) and (adv != 0).all()
+    else:
+        again = learner.advantages(d)[0]
+        assert adv.abs().max() < 1e-5 and again.abs().max() < 1e-5
+        first = coalition_actions(d["a"], macd_coalitions(2)[0], 0.0)
+        q1, q2 = (counterfactual_q(learner.wm, learner.actor, learner.slow_critic, d["h"], d["z"], first, 3, 0.99)
+                  for _ in range(2))
+        assert (q1 - q2).abs().max() > 0.1  # the rollouts themselves are random
 
 
 # --- Eq. 12 ----------------------------------------------------------------------------------------------------
@@ -311,11 +429,34 @@ def test_smoke_run_writes_metrics(tmp_path, extra):
     assert [r["global_step"] for r in evals] == [120, 240] and all(math.isfinite(r["eval/episodic_return"]) for r in evals)
 
 
+@pytest.mark.parametrize("extra,branches", [
+    (["--credit", "rmco"], 0),
+    (["--credit", "coma", "--coma-samples", "2", "--world-model", "dide", "--state-error-episodes", "2",
+      "--state-error-horizon", "10"], 5),
+    (["--credit", "shapley", "--cf-horizon", "20", "--state-error-episodes", "1", "--state-error-horizon", "10"], 4),
+])
+def test_smoke_run_of_each_ablation(tmp_path, extra, branches):
+    out = run_script(tmp_path, *TINY_FLAGS, *extra)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    updates = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if "losses/model" in line]
+    assert len(updates) == 2 and all(math.isfinite(r["losses/actor"]) for r in updates)
+    # 1 imagination epoch x 2 PPO epochs x (2 x 8 start states x 4 imagined steps) x branches per start state
+    assert all(r["credit/branch_rollouts"] == 2 * 64 * branches for r in updates)
+    assert all(("losses/model_pred_obs" in r) == ("dide" in extra) != ("losses/model_pred_state" in r) for r in updates)
+    if "--state-error-episodes" in extra:
+        rows = (run_dir / "state_error.csv").read_text().splitlines()
+        assert rows[0] == "horizon,mse,ci95,episodes" and len(rows) == 11
+        assert all(math.isfinite(float(r.split(",")[1])) for r in rows[1:])
+        assert (run_dir / "state_error.png").read_bytes()[:4] == b"\x89PNG"
+
+
 @pytest.mark.parametrize("flags,message", [
     (["--scenario", "Cheetah"], "unknown --scenario 'Cheetah'; choose from HalfCheetah, Ant"),
     (["--agent-conf", "3x2"], "--agent-conf '3x2' is not one of HalfCheetah's: 2x3, 6x1"),
     (["--cf-horizon", "-1"], "--cf-horizon must be >= 0"),
     (["--imag-batch-size", "0"], "--imag-batch-size must be > 0"),
+    (["--coma-samples", "0"], "--coma-samples must be > 0"),
     pytest.param(["--cuda"], "--cuda given but torch sees no CUDA device",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
 ])

@@ -1,3 +1,4 @@
+import inspect
 import json
 import math
 import os
@@ -16,7 +17,8 @@ import macd_mamujoco  # noqa: E402
 import macd_smac  # noqa: E402
 from envs import smac as smac_envs  # noqa: E402
 from macd_smac import (  # noqa: E402
-    Args, Learner, counterfactual_advantage, counterfactual_q, imagine, policy_step,
+    Args, Learner, coalition_actions, coma_actions, coma_alternatives, counterfactual_q, credit_advantage, imagine,
+    macd_coalitions, policy_step, shapley_coalitions,
 )
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
@@ -43,6 +45,17 @@ def test_shared_math_in_both_scripts(module):
     loss, _ = module.ppo_actor_loss(torch.log(torch.tensor([[1.5, 0.5]])), torch.zeros(1, 2),
                                     torch.tensor([[1.0, -2.0]]), 0.2)
     assert loss.item() == pytest.approx(-(1.2 - 1.6))
+
+
+SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_return", "mlp", "with_agent_id",
+          "AgentTransformer", "Critic", "credit_advantage", "coalition_actions", "macd_coalitions",
+          "shapley_coalitions", "coma_actions", "ppo_actor_loss", "critic_loss", "state_error", "write_state_error",
+          "timed", "mean_logs"]
+
+
+@pytest.mark.parametrize("name", SHARED)
+def test_shared_parts_are_identical_to_the_letter(name):
+    assert inspect.getsource(getattr(macd_mamujoco, name)) == inspect.getsource(getattr(macd_smac, name))
 
 
 # --- the environment wrapper -------------------------------------------------------------------------------------
@@ -220,8 +233,16 @@ def test_predicted_unavailable_actions_are_never_imagined(env_3m):
         return out
 
     learner.actor.sample = spy
-    counterfactual_q(learner.wm, learner.actor, learner.critic, h, z, traj["a"][0], 4, 0.99)
+    first = coalition_actions(traj["a"][0], macd_coalitions(3)[0], 0.0)
+    counterfactual_q(learner.wm, learner.actor, learner.critic, h, z, first, 4, 0.99)
     assert len(seen) == 3 and not torch.isin(torch.cat(seen), torch.tensor([0, 1, 5])).any()
+    # MACD-COMA's alternatives a'_i: the unavailable ones carry no weight and are replaced by the agent's own action
+    avail = learner.wm.avail(h, z)
+    alternatives, weight = coma_alternatives(learner.actor, torch.cat([h, z], -1), traj["a"][0], avail)
+    assert torch.equal(weight[..., [0, 1, 5]], torch.zeros(64, 3, 3))
+    assert torch.allclose(weight.sum(-1), torch.ones(64, 3))
+    first = coma_actions(traj["a"][0], alternatives)[0]
+    assert not torch.isin(first.argmax(-1), torch.tensor([0, 1, 5])).any()
 
 
 # --- Eq. 9 with one-hot actions on a hand-built model ------------------------------------------------------------
@@ -258,11 +279,56 @@ class HandCritic:
 def test_discrete_counterfactual_advantage_on_hand_built_model(default, expected):
     a = torch.eye(4)[torch.tensor([[2, 3]])]  # one start state: agent 0 takes action 2, agent 1 action 3
     h = torch.zeros(1, 2, 4)
-    q = counterfactual_q(HandWorld(), HandActor(), HandCritic(), h, h, a, 3, 0.9, default)
+    masks, plus, minus, weight = macd_coalitions(2)
+    q = counterfactual_q(HandWorld(), HandActor(), HandCritic(), h, h, coalition_actions(a, masks, default), 3, 0.9)
     # factual: r_1 = 1, then r = 0 (the policy takes action 0), then 0.9^3 V = 0.729 * 5
     assert q[0, 0].item() == pytest.approx(1 + 0.729 * 5)
     # d = zero vector: agent 0 loses its reward of 1; d = one-hot of action 2 (as if 2 were the no-op): nothing lost
-    assert torch.allclose(counterfactual_advantage(q), torch.tensor([expected]))
+    assert torch.allclose(credit_advantage(q, plus, minus, weight), torch.tensor([expected]))
+
+
+class TableWorld:
+    """h = the joint one-hot action; reward = sum_i TABLE[i] . h_i (0 for d = the zero vector); H_c = 1, V = 0."""
+    groups, classes = 1, 2
+    TABLE = torch.tensor([[1.0, -2.0, 0.5, 3.0], [0.0, 4.0, -1.0, 2.0], [0.0, 0.0, 0.0, 0.0]])  # agent 2: no effect
+
+    def img_step(self, h, z, a, uniform=None):
+        return a.clone(), z
+
+    def reward_cont(self, h, z):
+        return (h * self.TABLE).sum((-2, -1)), torch.ones(h.shape[0])
+
+
+class TableActor:
+    """pi_i over the available actions, proportional to PREF."""
+    PREF = torch.tensor([1.0, 2.0, 3.0, 4.0])
+
+    def log_probs(self, x, avail):
+        p = self.PREF * avail
+        return torch.log(p / p.sum(-1, keepdim=True))
+
+
+@pytest.mark.parametrize("rule", ["macd", "coma", "shapley"])
+def test_discrete_additive_reward_for_every_rule(rule):
+    a = torch.eye(4)[torch.tensor([[3, 1, 2], [0, 2, 1]])]  # (B=2, N=3, A=4)
+    avail = torch.ones(2, 3, 4, dtype=torch.bool)
+    avail[1, 0, 3] = False  # start state 1: agent 0 cannot take action 3
+    table = TableWorld.TABLE
+    own = (a * table).sum(-1)
+    if rule == "coma":  # f_i(a_i) - sum_j pi_i(j) f_i(j), pi over the available actions
+        pi = TableActor.PREF * avail / (TableActor.PREF * avail).sum(-1, keepdim=True)
+        expected = own - (pi * table).sum(-1)
+        alternatives, weight = coma_alternatives(TableActor(), torch.zeros(2, 3, 1), a, avail)
+        first, plus, minus = coma_actions(a, alternatives)
+    else:  # f_i(a_i) - f_i(d), d = the zero vector
+        expected = own
+        masks, plus, minus, weight = macd_coalitions(3) if rule == "macd" else shapley_coalitions(3, 6, 0)
+        first = coalition_actions(a, masks, 0.0)
+    h = torch.zeros(2, 3, 4)
+    q = counterfactual_q(TableWorld(), None, HandCritic(), h, h, first, 1, 0.9) - 5.0  # HandCritic: V = 5
+    adv = credit_advantage(q, plus, minus, weight)
+    assert torch.allclose(adv, expected, atol=1e-6)
+    assert torch.equal(adv[:, 2], torch.zeros(2))
 
 
 # --- the script as a user runs it --------------------------------------------------------------------------------
@@ -285,11 +351,26 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     assert [r["global_step"] for r in evals] == [100, 200]
 
 
+@pytest.mark.parametrize("extra", [["--credit", "rmco", "--state-error-episodes", "2", "--state-error-horizon", "8"],
+                                   ["--credit", "coma", "--world-model", "dide"], ["--credit", "shapley"]])
+def test_smoke_run_of_each_ablation(tmp_path, extra):
+    out = run_script(tmp_path, *TINY_FLAGS, *extra)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    updates = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if "losses/model" in line]
+    assert updates and all(math.isfinite(r["losses/actor"]) for r in updates)
+    per_start = {"rmco": 0, "coma": 1 + 3 * 8, "shapley": 8}[extra[1]]  # 3m: 3 agents, 8 actions
+    assert all(r["credit/branch_rollouts"] == 2 * 64 * per_start for r in updates)
+    assert all(("losses/model_pred_obs" in r) == ("dide" in extra) for r in updates)
+    assert (run_dir / "state_error.csv").exists() == ("--state-error-episodes" in extra)
+
+
 @pytest.mark.parametrize("flags,message", [
     (["--map-name", "MMM"], "MMM needs a medivac"),
     (["--cf-horizon", "-2"], "--cf-horizon must be >= 0"),
     (["--map-name", "3m", "--backend", "sc2"], "the sc2 backend needs"),
     (["--default-action", "first"], "--default-action"),
+    (["--world-model", "dide", "--state-error-episodes", "4"], "which SMAC maps lack"),
 ])
 def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
     out = run_script(tmp_path, *flags)
