@@ -1,13 +1,16 @@
 # MACD (Chai et al., AAMAS 2024) for discrete actions on SMAC maps (SMAX or StarCraft II); README.md, "macd_smac.py".
+import copy
+import glob
 import json
 import math
 import os
 import random
+import re
 import shlex
+import signal
 import sys
 import time
 from contextlib import contextmanager
-from collections import deque
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -39,6 +42,18 @@ class Args:
     """the wandb entity (team)"""
     runs_dir: str = "runs"
     """the folder under which runs/<run_name>/ is written"""
+    save_model: bool = False
+    """write runs/<run_name>/checkpoint.pt every --checkpoint-interval env steps, at the end and when stopped"""
+    checkpoint_interval: int = 10_000
+    """env steps between checkpoints (written at the first episode end after each multiple; 0: end and stop only)"""
+    resume: str | None = None
+    """continue the run in this run directory from its checkpoint.pt; its args.json gives the defaults of every flag"""
+    eval_only: bool = False
+    """with --resume: evaluate the saved policy (and --capture-video, --state-error-episodes) without training"""
+    capture_video: bool = False
+    """record the first battle of every evaluation to runs/<run_name>/videos/ (gif, JaxMARL's SMAX visualizer)"""
+    max_nonfinite: int = 10
+    """stop the run, with a checkpoint, after this many non-finite losses or gradients of one network in a row"""
 
     # --- environment ---
     map_name: str = "2s3z"
@@ -48,7 +63,9 @@ class Args:
     total_timesteps: int | None = None
     """environment steps of the whole run; default: the map's budget in Table 1, else 200000"""
     eval_interval: int = 10_000
-    """evaluate the greedy policy in a separate environment every this many env steps (0: never)"""
+    """evaluate the greedy policy in a separate environment at the first episode end after every multiple of this
+    many env steps (0: never)"""
+
     eval_episodes: int = 32
     """episodes per evaluation (32, as is usual on SMAC)"""
     win_rate_window: int = 32
@@ -177,9 +194,10 @@ def check_args(args: Args) -> None:
     positive = ["total_timesteps", "win_rate_window", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
                 "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups",
                 "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers",
-                "shapley_samples", "state_error_horizon", "state_error_context"]
+                "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
-                    "eval_interval", "eval_episodes", "shapley_exact_max", "state_error_episodes"]
+                    "eval_interval", "eval_episodes", "shapley_exact_max", "state_error_episodes",
+                    "checkpoint_interval"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -194,6 +212,11 @@ def check_args(args: Args) -> None:
         raise ValueError("--gamma must be in (0, 1] and --gae-lambda in [0, 1]")
     if args.cuda and not torch.cuda.is_available():
         raise ValueError("--cuda given but torch sees no CUDA device; drop --cuda to train on the CPU")
+    if args.eval_only and not args.resume:
+        raise ValueError("--eval-only evaluates a saved run: give it --resume runs/<run_name>")
+    if args.capture_video and args.backend == "sc2":
+        raise ValueError("--capture-video draws SMAX battles; for StarCraft II use its own replays "
+                         "(StarCraft2Env.save_replay)")
     if args.world_model == "dide" and args.state_error_episodes:
         raise ValueError("--state-error-episodes with --world-model dide needs a map from local observations to the "
                          "global state, which SMAC maps lack; use it with cide")
@@ -630,6 +653,18 @@ class Replay:
         idx = (starts[None, :] + np.arange(length)[:, None]) % self.capacity
         return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
 
+    def state_dict(self, pos: int, size: int):
+        """The buffer as it was when its write position was `pos` and its size `size`, oldest step first. Sampling
+        counts from the oldest step, so a reloaded buffer samples the same sequences as the original."""
+        idx = ((pos if size == self.capacity else 0) + np.arange(size)) % self.capacity
+        return {k: torch.from_numpy(v[idx]) for k, v in self.data.items()}
+
+    def load_state_dict(self, state):
+        size = min(len(state["reward"]), self.capacity)  # the newest steps if this buffer is smaller
+        for k, v in state.items():
+            self.data[k][:size] = v[len(v) - size:].numpy()
+        self.size, self.pos = size, size % self.capacity
+
 
 # ---------------------------------------------------------------------------------------------------------------
 # Algorithm 1, one training iteration: model learning phase, then policy learning phase
@@ -648,16 +683,39 @@ class Learner:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=args.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=args.critic_lr)
         self.ent_coef = args.ent_coef
+        self.nonfinite = {"model": 0, "actor": 0, "critic": 0}  # skipped updates: in all, and in a row
+        self.nonfinite_in_a_row = dict(self.nonfinite)
         # d of Eq. 9: the zero vector (Sec. 3.2), or the one-hot stop / no-op action
         self.default_action = 0.0 if args.default_action == "zero" else torch.eye(A, device=device)[env.noop_action]
         self.coma_width = A  # P: alternatives a'_i per agent in Eq. 2, all of agent i's actions
 
-    def step(self, opt, params, loss):
+    PARTS = ("wm", "actor", "critic", "slow_critic", "wm_opt", "actor_opt", "critic_opt")
+
+    def state_dict(self):
+        counters = {"ent_coef": self.ent_coef, "nonfinite": dict(self.nonfinite),
+                    "nonfinite_in_a_row": dict(self.nonfinite_in_a_row)}
+        return {k: getattr(self, k).state_dict() for k in self.PARTS} | counters
+
+    def load_state_dict(self, state):
+        for k in self.PARTS:
+            getattr(self, k).load_state_dict(state[k])
+        self.ent_coef, self.nonfinite, self.nonfinite_in_a_row = (state[k] for k in ("ent_coef", "nonfinite",
+                                                                                     "nonfinite_in_a_row"))
+
+    def step(self, name: str, opt, params, loss):
+        """One gradient step; skipped, and counted, when the loss or the gradient norm is not finite. After
+        --max-nonfinite skips of one network in a row, raises FloatingPointError."""
         opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(params, self.args.max_grad_norm)
-        opt.step()
-        return grad_norm
+        if torch.isfinite(loss) and torch.isfinite(grad_norm):
+            opt.step()
+            self.nonfinite_in_a_row[name] = 0
+            return
+        self.nonfinite[name] += 1
+        self.nonfinite_in_a_row[name] += 1
+        if self.nonfinite_in_a_row[name] >= self.args.max_nonfinite:
+            raise FloatingPointError(f"{self.nonfinite_in_a_row[name]} non-finite {name} updates in a row")
 
     def train_model(self, replay: Replay, rng):
         """Algorithm 1 lines 6-10."""
@@ -665,7 +723,7 @@ class Learner:
         for _ in range(args.model_epochs):
             batch = replay.sample(rng, args.model_batch_size, args.seq_len, self.device)
             total, losses = self.wm.loss(batch, args)
-            self.step(self.wm_opt, self.wm.parameters(), total)
+            self.step("model", self.wm_opt, self.wm.parameters(), total)
             logs.append({f"losses/model_{k}": v.item() for k, v in losses.items()} | {"losses/model": total.item()})
         return logs
 
@@ -718,10 +776,10 @@ class Learner:
         logp, entropy = self.actor.log_prob_entropy(torch.cat([d["h"][mb], d["z"][mb]], -1), d["u"][mb], d["avail"][mb])
         pg_loss, ratio = ppo_actor_loss(logp, d["logp"][mb], adv[mb], args.clip_coef, d["weight"][mb])
         ent = (d["weight"][mb, None] * entropy).sum(-1).mean()
-        self.step(self.actor_opt, self.actor.parameters(), pg_loss - self.ent_coef * ent)
+        self.step("actor", self.actor_opt, self.actor.parameters(), pg_loss - self.ent_coef * ent)
         self.ent_coef *= args.ent_decay
         v_loss = (d["weight"][mb] * critic_loss(self.critic, d["h"][mb], d["z"][mb], d["target"][mb])).mean()
-        self.step(self.critic_opt, self.critic.parameters(), v_loss)
+        self.step("critic", self.critic_opt, self.critic.parameters(), v_loss)
         with torch.no_grad():  # slow target critic (authors' code: EMA fraction 0.02)
             for p, sp in zip(self.critic.parameters(), self.slow_critic.parameters()):
                 sp.lerp_(p, args.critic_ema)
@@ -756,7 +814,8 @@ class Learner:
                 with timed(times, "ppo"):
                     for mb in torch.randperm(len(adv), device=self.device).split(self.args.ppo_minibatch_size):
                         logs.append(self.ppo_update(d, adv, mb))
-        return logs + [{"credit/branch_rollouts": rollouts}]
+        counts = {f"{k}/nonfinite_updates": n for k, n in self.nonfinite.items()}
+        return logs + [{"credit/branch_rollouts": rollouts} | counts]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -774,9 +833,13 @@ def policy_step(wm: WorldModel, actor: Actor, h, z, obs, prev_act, first: float,
     return h, z, action[0].cpu().numpy()
 
 
-def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_steps: int | None = None):
+def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_steps: int | None = None,
+                video: str | None = None):
     """One episode of the joint policy (its first max_steps steps at most), as arrays in the replay's layout:
-    step t holds o_t, s_t, a_{t-1} (one-hot), r_t, first_t; and whether the battle was won."""
+    step t holds o_t, s_t, a_{t-1} (one-hot), r_t, first_t; and whether the battle was won. With `video` (a path
+    without extension), also recorded there."""
+    if video:
+        env.start_recording()
     obs, state, avail = env.reset()
     h, z = wm.initial(1, device)
     prev_act, first, done, won = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0, False, False
@@ -787,12 +850,15 @@ def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_ste
         first, done = 0.0, terminated or truncated
         for k, v in zip(ep, (obs, state, prev_act, reward, first)):
             ep[k].append(v)
+    if video:
+        env.save_recording(video)
     return {k: np.asarray(v, np.float32) for k, v in ep.items()} | {"won": float(won)}
 
 
-def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device):
-    """Win rate and mean team return of the greedy joint policy over `episodes` battles of a separate environment."""
-    eps = [run_episode(env, wm, actor, device, greedy=True) for _ in range(episodes)]
+def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: str | None = None):
+    """Win rate and mean team return of the greedy joint policy over `episodes` battles of a separate environment;
+    with `video`, the first battle is recorded there."""
+    eps = [run_episode(env, wm, actor, device, True, video=video if e == 0 else None) for e in range(episodes)]
     return {"eval/win_rate": float(np.mean([ep["won"] for ep in eps])),
             "eval/episodic_return": float(np.mean([ep["reward"].sum() for ep in eps]))}
 
@@ -858,34 +924,91 @@ def mean_logs(logs):
     return {k: float(np.mean([d[k] for d in logs if k in d])) for k in keys}
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# Checkpoints: plain data only (tensors, numbers, strings), read with torch.load(weights_only=True), written atomically
+# ---------------------------------------------------------------------------------------------------------------
+MUST_MATCH = ["map_name", "backend", "world_model", "hidden_dim", "deter_dim", "stoch_groups",
+              "stoch_classes", "mlp_layers", "comm_layers", "pred_layers", "critic_layers", "heads", "ff_dim",
+              "twohot_bins"]
+
+
+def rng_states(rng, envs) -> dict:
+    """Every random generator of the run: Python, numpy (global and the run's own), torch, the environments."""
+    np_state = np.random.get_state(legacy=False)
+    np_state["state"] = {"key": np_state["state"]["key"].tolist(), "pos": np_state["state"]["pos"]}
+    return {"python": random.getstate(), "numpy": np_state, "rng": rng.bit_generator.state,
+            "torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+            "envs": [env.rng_state() for env in envs]}
+
+
+def set_rng_states(states: dict, rng, envs):
+    random.setstate(states["python"])
+    np_state = states["numpy"]
+    np.random.set_state(np_state | {"state": np_state["state"] | {"key": np.array(np_state["state"]["key"], np.uint32)}})
+    rng.bit_generator.state = states["rng"]
+    torch.set_rng_state(states["torch"])
+    if states["cuda"]:
+        torch.cuda.set_rng_state_all(states["cuda"])
+    for env, state in zip(envs, states["envs"]):
+        env.set_rng_state(state)
+
+
+def save_checkpoint(run_dir: str, checkpoint: dict):
+    """Write run_dir/checkpoint.pt atomically: a temporary file, flushed to disk, then renamed over the old one."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    with open(path + ".tmp", "wb") as f:
+        torch.save(checkpoint, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(path + ".tmp", path)
+
+
+def load_checkpoint(run_dir: str, args: Args) -> dict:
+    """run_dir/checkpoint.pt as data (never code); ValueError, one line, if it is missing, unreadable or made for
+    another environment or network size than `args`."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.isfile(path):
+        raise ValueError(f"{path} does not exist (checkpoints are written with --save-model)")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        saved = checkpoint["args"]
+    except Exception as e:  # truncated zip, garbage, a pickle of code objects: torch raises many kinds
+        raise ValueError(f"{path} is corrupt, truncated or more than plain data ({type(e).__name__}); it cannot be loaded") from None
+    for name in MUST_MATCH:
+        if saved[name] != getattr(args, name):
+            raise ValueError(f"{path} was saved with --{name.replace('_', '-')} {saved[name]}, but this run has "
+                             f"{getattr(args, name)}")
+    return checkpoint
+
+
+def saved_args(run_dir: str) -> Args:
+    """The settings of the run in run_dir (its args.json), as the defaults of a resumed run."""
+    try:
+        with open(os.path.join(run_dir, "args.json")) as f:
+            return Args(**json.load(f))
+    except (OSError, ValueError, TypeError) as e:
+        raise ValueError(f"--resume {run_dir}: no readable args.json of this script there ({type(e).__name__})") from None
+
+
+def write_json(path: str, obj):
+    with open(path + ".tmp", "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(path + ".tmp", path)
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     try:
+        if args.resume:  # the run's own settings are the defaults; flags given now override them
+            args = tyro.cli(Args, default=saved_args(args.resume))
         check_args(args)
-        env = make_env(args.map_name, args.backend, args.seed)
+        checkpoint = load_checkpoint(args.resume, args) if args.resume else None
+        env = make_env(args.map_name, args.backend, args.seed)  # SMAX: its JAX key comes from the seed
         eval_env = make_env(args.map_name, args.backend, args.seed + 10_000)
     except ValueError as e:
         sys.exit(f"error: {e}")
-    run_name = f"{args.map_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = os.path.join(args.runs_dir, run_name)
-    os.makedirs(run_dir)
-    with open(os.path.join(run_dir, "args.json"), "w") as f:
-        json.dump(asdict(args), f, indent=2)
-    with open(os.path.join(run_dir, "command.txt"), "w") as f:
-        f.write(shlex.join([sys.executable] + sys.argv) + "\n")
-    if args.track:
-        import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args), name=run_name)
-    metrics_file = open(os.path.join(run_dir, "metrics.jsonl"), "a")
-
-    def log(global_step, metrics):
-        metrics_file.write(json.dumps({"global_step": global_step} | metrics) + "\n")
-        metrics_file.flush()
-        if args.track:
-            wandb.log(metrics, step=global_step)
-
-    # seeding
+    # seeding: Python, numpy, torch and the environments; a resumed run then restores every generator's state
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -898,52 +1021,151 @@ if __name__ == "__main__":
     learner = Learner(args, env, device)
     wm, actor = learner.wm, learner.actor
     replay = Replay(min(args.buffer_size, args.total_timesteps), env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
+    counters = {"global_step": 0, "last_eval": 0, "last_checkpoint": 0, "won": []}  # won: the last battles
+    if checkpoint:
+        try:
+            learner.load_state_dict(checkpoint["learner"])
+            replay.load_state_dict(checkpoint["replay"])
+            set_rng_states(checkpoint["rng"], rng, [env, eval_env])
+            counters = checkpoint["counters"]
+        except (KeyError, RuntimeError, ValueError, TypeError, IndexError) as e:
+            sys.exit(f"error: {args.resume}/checkpoint.pt does not fit this run: {type(e).__name__} "
+                     f"{(str(e).strip().splitlines() or [''])[0][:200]}")
+
+    if args.resume:
+        run_dir = args.resume
+        run_name = os.path.basename(os.path.normpath(run_dir))
+    else:
+        run_name = f"{args.map_name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = os.path.join(args.runs_dir, run_name)
+        os.makedirs(run_dir)
+    with open(os.path.join(run_dir, "command.txt"), "a") as f:  # one line per launch: resumes are appended
+        f.write(shlex.join([sys.executable] + sys.argv) + "\n")
+
+    def video_path(name):
+        os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
+        return os.path.join(run_dir, "videos", name)
+
+    if args.eval_only:
+        step = counters["global_step"]
+        video = video_path(f"eval_only_{step}") if args.capture_video else None
+        result = {"global_step": step} | evaluate(eval_env, wm, actor, args.eval_episodes, device, video)
+        with open(os.path.join(run_dir, "eval_only.jsonl"), "a") as f:
+            f.write(json.dumps(result) + "\n")
+        print(json.dumps(result))
+        if args.state_error_episodes:
+            write_state_error(run_dir, state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
+        env.close()
+        eval_env.close()
+        sys.exit(0)
+
+    write_json(os.path.join(run_dir, "args.json"), asdict(args))
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, config=asdict(args), name=run_name,
+                   id=re.sub(r"[^\w-]", "-", run_name), resume="allow")
+    metrics_file = open(os.path.join(run_dir, "metrics.jsonl"), "a")  # appended, never truncated
+
+    def log(global_step, metrics):
+        metrics_file.write(json.dumps({"global_step": global_step} | metrics) + "\n")
+        metrics_file.flush()
+        if args.track:
+            wandb.log(metrics, step=global_step)
+
+    def boundary():
+        """The run at an episode end, before the next reset: all that is needed to redo what follows exactly (the
+        networks do not change within an episode)."""
+        return {"rng": rng_states(rng, [env, eval_env]), "replay": (replay.pos, replay.size),
+                "counters": copy.deepcopy(counters)}
+
+    def save(at):
+        save_checkpoint(run_dir, {"args": asdict(args), "learner": learner.state_dict(),
+                                  "replay": replay.state_dict(*at["replay"]), "rng": at["rng"], "counters": at["counters"]})
+
+    def close():
+        progress.close()
+        env.close()
+        eval_env.close()
+        metrics_file.close()
+        if args.track:
+            wandb.finish()
+
+    stop = []  # the signal that asked the run to stop
+
+    def on_signal(signum, frame):
+        if stop:  # a second signal: leave at once; the last checkpoint on disk is intact (atomic writes)
+            os._exit(128 + signum)
+        stop.append(signum)
+        tqdm.write(f"{signal.Signals(signum).name}: stopping after the current step"
+                   f"{', with a checkpoint' if args.save_model else ''} (once more to stop at once, without one)")
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
 
     from tqdm import tqdm
 
-    progress = tqdm(total=args.total_timesteps, unit="step", dynamic_ncols=True, mininterval=1.0)
-    start_time, ep_return, ep_len, won_history = time.time(), 0.0, 0, deque(maxlen=args.win_rate_window)
-    obs, state, avail = env.reset()
-    prev_act = np.zeros((env.n_agents, env.act_dim), np.float32)
-    replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0, avail=avail)
-    h, z = wm.initial(1, device)
-    first = 1.0
-    for global_step in range(1, args.total_timesteps + 1):
-        h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first, avail)
-        if global_step <= args.learning_starts:  # uniform among the available actions
-            action = np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
-        obs, state, avail, reward, terminated, truncated, won = env.step(action.argmax(-1))
-        ep_return, ep_len, prev_act, first = ep_return + reward, ep_len + 1, action, 0.0
-        replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated), first=0.0,
-                   avail=avail)
-        progress.update(1)
-        if terminated or truncated:
-            won_history.append(won)
-            progress.set_postfix(ret=f"{ep_return:.2f}", win=f"{np.mean(won_history):.2f}",
-                                 sps=f"{global_step / (time.time() - start_time):.0f}")
-            log(global_step, {"charts/episodic_return": ep_return, "charts/episodic_length": ep_len,
-                              "charts/battle_won": float(won), "charts/win_rate": float(np.mean(won_history)),
-                              "charts/SPS": global_step / (time.time() - start_time)})
-            ep_return, ep_len = 0.0, 0
-            obs, state, avail = env.reset()
-            prev_act = np.zeros_like(prev_act)
-            replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0, avail=avail)
-            first = 1.0
-            # Algorithm 1: learn after every episode (not after the last one)
-            if args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len:
-                times = {}
+    global_step = counters["global_step"]
+    progress = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True, mininterval=1.0)
+    start_time, start_step = time.time(), global_step
+    at_boundary = saved = boundary()
+    while global_step < args.total_timesteps and not stop:
+        obs, state, avail = env.reset()  # Algorithm 1, line 2: an episode in the real environment
+        prev_act = np.zeros((env.n_agents, env.act_dim), np.float32)
+        replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0, avail=avail)
+        h, z = wm.initial(1, device)
+        first, done, ep_return, ep_len = 1.0, False, 0.0, 0
+        while not done and global_step < args.total_timesteps and not stop:
+            global_step += 1
+            h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first, avail)
+            if global_step <= args.learning_starts:  # uniform among the available actions
+                action = np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
+            obs, state, avail, reward, terminated, truncated, won = env.step(action.argmax(-1))
+            ep_return, ep_len, prev_act, first, done = ep_return + reward, ep_len + 1, action, 0.0, terminated or truncated
+            replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated), first=0.0,
+                       avail=avail)
+            progress.update(1)
+        if not done:  # ended or stopped inside an episode: a resumed run redoes it from the last episode end
+            break
+        sps = (global_step - start_step) / (time.time() - start_time)
+        counters["won"] = (counters["won"] + [float(won)])[-args.win_rate_window:]
+        win_rate = float(np.mean(counters["won"]))
+        progress.set_postfix(ret=f"{ep_return:.2f}", win=f"{win_rate:.2f}", sps=f"{sps:.0f}")
+        log(global_step, {"charts/episodic_return": ep_return, "charts/episodic_length": ep_len,
+                          "charts/battle_won": float(won), "charts/win_rate": win_rate, "charts/SPS": sps})
+        counters["global_step"] = global_step
+        # Algorithm 1: learn after every episode (not after the last one)
+        if args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len:
+            times = {}
+            try:
                 with timed(times, "model"):
                     model_logs = learner.train_model(replay, rng)
                 policy_logs = learner.train_policy(replay, rng, times)
-                log(global_step, mean_logs(model_logs) | mean_logs(policy_logs)
-                    | {f"time/{k}_s": v for k, v in times.items()} | {"charts/ent_coef": learner.ent_coef})
-        if args.eval_interval and global_step % args.eval_interval == 0:
-            log(global_step, evaluate(eval_env, wm, actor, args.eval_episodes, device))
-    progress.close()
-    if args.state_error_episodes:
+            except FloatingPointError as e:  # --max-nonfinite in a row: stop rather than train on garbage
+                save(boundary())
+                close()
+                sys.exit(f"error: stopped at env step {global_step}: {e}; checkpoint written to {run_dir}")
+            log(global_step, mean_logs(model_logs) | mean_logs(policy_logs)
+                | {f"time/{k}_s": v for k, v in times.items()} | {"charts/ent_coef": learner.ent_coef})
+        if args.eval_interval and global_step // args.eval_interval > counters["last_eval"] // args.eval_interval:
+            counters["last_eval"] = global_step
+            video = video_path(f"eval_{global_step}") if args.capture_video else None
+            log(global_step, evaluate(eval_env, wm, actor, args.eval_episodes, device, video))
+            if video and args.track:
+                wandb.log({"eval/video": wandb.Video(glob.glob(video + ".*")[0])}, step=global_step)
+        interval = args.checkpoint_interval
+        due = args.save_model and (global_step == args.total_timesteps
+                                   or interval and global_step // interval > counters["last_checkpoint"] // interval)
+        if due:
+            counters["last_checkpoint"] = global_step
+        at_boundary = boundary()
+        if due:
+            save(at_boundary)
+            saved = at_boundary
+    if args.save_model and at_boundary is not saved:  # at the end, or when stopped: the last episode end
+        save(at_boundary)
+    if args.state_error_episodes and not stop:
         write_state_error(run_dir, state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
-    env.close()
-    eval_env.close()
-    metrics_file.close()
-    if args.track:
-        wandb.finish()
+    close()
+    if stop:
+        sys.exit(128 + stop[0])  # 130 for SIGINT, 143 for SIGTERM

@@ -69,6 +69,7 @@ class MaMuJoCo:
             self.act_low[i, : act_dims[i]] = self.env.action_space(a).low
             self.act_high[i, : act_dims[i]] = self.env.action_space(a).high
         self._act_dims = act_dims
+        self._frames = None  # a list while recording
         # obs_index[i, j]: the entry of the global state that agent i's observation entry j copies (-1: padding);
         # gymnasium-robotics' observation factorization, used to map predicted observations onto the state (Fig. 5b).
         # None where the scenario has none (Reacher, Pusher, CoupledHalfCheetah).
@@ -88,6 +89,7 @@ class MaMuJoCo:
     def reset(self, seed: int | None = None):
         """Returns observations (N, obs_dim) and the global state (state_dim,)."""
         obs, _ = self.env.reset(seed=seed)
+        self._record()
         if seed is not None:
             for i, a in enumerate(self.agents):
                 self.env.action_space(a).seed(seed + i)
@@ -97,6 +99,7 @@ class MaMuJoCo:
         """actions (N, act_dim), padded entries ignored. Returns obs, state, team reward, terminated, truncated."""
         acts = {a: actions[i, : self._act_dims[i]].astype(np.float32) for i, a in enumerate(self.agents)}
         obs, rew, term, trunc, _ = self.env.step(acts)
+        self._record()
         a0 = self.agents[0]
         return self._obs(obs), self.env.state().astype(np.float32), float(rew[a0]), bool(term[a0]), bool(trunc[a0])
 
@@ -107,12 +110,22 @@ class MaMuJoCo:
     def set_rng_state(self, state):
         self.env.single_agent_env.unwrapped.np_random.bit_generator.state = state
 
-    @property
-    def fps(self) -> float:
-        return self.env.single_agent_env.metadata["render_fps"]
+    def start_recording(self):
+        """Record a frame after every reset and step from now on (needs render_mode="rgb_array")."""
+        self._frames = []
 
-    def render(self):
-        return self.env.render()
+    def _record(self):
+        if self._frames is not None:
+            self._frames.append(self.env.render())
+
+    def save_recording(self, path: str) -> str:
+        """Write the recorded frames to path + ".mp4" at the scenario's frame rate and stop recording."""
+        import imageio.v2 as imageio
+
+        fps = self.env.single_agent_env.metadata["render_fps"]
+        imageio.mimwrite(path + ".mp4", self._frames, fps=fps, macro_block_size=1)
+        self._frames = None
+        return path + ".mp4"
 
     def close(self):
         self.env.close()

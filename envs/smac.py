@@ -90,7 +90,7 @@ class SMAX:
         self._reset, self._step = jax.jit(reset), jax.jit(step)
         self._split = jax.jit(lambda k: jax.random.split(k))
         self._key, self._jnp = jax.random.PRNGKey(seed), jnp
-        self._state = None
+        self._state, self._env, self._steps = None, env, None  # _steps: a list while recording
         self.obs_dim = env.observation_space(env.agents[0]).shape[0]
         self.obs_mask, self.obs_index = np.ones((self.n_agents, self.obs_dim), np.float32), None  # no obs -> state map
         obs, state, _ = self.reset()  # compiles reset
@@ -105,15 +105,43 @@ class SMAX:
 
     def reset(self):
         self._state, (obs, state, avail, _, _) = self._reset(self._next_key())
+        self._record()
         return np.array(obs, np.float32), np.array(state, np.float32), np.array(avail, np.float32)
 
     def step(self, actions: np.ndarray):
         self._state, reward, t, (obs, state, avail, won, ended) = self._step(self._next_key(), self._state,
                                                                              np.asarray(actions, np.int32))
+        self._record()
         terminated = bool(ended)
         truncated = not terminated and int(t) >= self.max_steps
         return (np.array(obs, np.float32), np.array(state, np.float32), np.array(avail, np.float32),
                 float(reward), terminated, truncated, bool(won))
+
+    def start_recording(self):
+        """Record every step from now on for JaxMARL's visualizer."""
+        self._steps = []
+
+    def _record(self):
+        if self._steps is not None:  # the visualizer's frame: (key, simulator state, every unit's last attack)
+            sim = self._state.state
+            self._steps.append((None, sim, dict(zip(self._env.all_agents, np.asarray(sim.prev_attack_actions)))))
+
+    def save_recording(self, path: str) -> str:
+        """Draw the recorded steps with JaxMARL's SMAXVisualizer to path + ".gif", one frame per step, and stop
+        recording. (Its own expansion into the simulator's sub-steps re-runs SMAX unjitted: 7 s per step here.)"""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        matplotlib.rcParams["animation.writer"] = "pillow"
+        import matplotlib.pyplot as plt
+        from jaxmarl.viz.visualizer import SMAXVisualizer
+
+        viz = SMAXVisualizer(self._env, self._steps)
+        viz.have_expanded = True
+        viz.animate(save_fname=path + ".gif", view=False)
+        plt.close("all")
+        self._steps = None
+        return path + ".gif"
 
     def rng_state(self):
         """The JAX key behind reset() and step(), as plain data, for checkpoints."""

@@ -1,8 +1,12 @@
+import glob
 import json
 import math
 import os
+import shutil
+import signal
 import subprocess
 import sys
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -426,7 +430,8 @@ def test_smoke_run_writes_metrics(tmp_path, extra):
         assert all(math.isfinite(r[key]) for r in updates), key
     assert "charts/SPS" in episodes[0]
     evals = [r for r in rows if "eval/episodic_return" in r]
-    assert [r["global_step"] for r in evals] == [120, 240] and all(math.isfinite(r["eval/episodic_return"]) for r in evals)
+    # at the first episode end after each multiple of --eval-interval 120 (episodes end at 80, 160, 240)
+    assert [r["global_step"] for r in evals] == [160, 240] and all(math.isfinite(r["eval/episodic_return"]) for r in evals)
 
 
 @pytest.mark.parametrize("extra,branches", [
@@ -465,3 +470,165 @@ def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
     assert out.returncode != 0
     assert message in out.stderr and "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "runs").exists()
+
+
+# --- reproducible, resumable, inspectable runs ---------------------------------------------------------------------
+def metrics(run_dir):
+    """metrics.jsonl without its wall-clock fields."""
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if not k.startswith("time/") and k != "charts/SPS"} for r in rows]
+
+
+def start_script(tmp_path, *flags):
+    return subprocess.Popen([sys.executable, os.path.join(ROOT, "macd_mamujoco.py"), "--runs-dir",
+                             str(tmp_path / "runs"), *flags], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def sigterm_after_first_episode(proc, runs):
+    """SIGTERM as soon as the run has logged its first episode (while it trains or runs its second one)."""
+    while not any(os.path.getsize(f) for f in glob.glob(str(runs / "*" / "metrics.jsonl"))):
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    return proc.communicate(timeout=600)
+
+
+def test_same_seed_same_metrics_and_sigterm_then_resume_reproduces_the_run(tmp_path):
+    flags = [*TINY_FLAGS, "--save-model", "--checkpoint-interval", "0"]
+    for name in ("a", "b"):  # two runs with the same seed
+        assert run_script(tmp_path / name, *flags).returncode == 0
+    (a,), (b,) = ((tmp_path / n / "runs").iterdir() for n in ("a", "b"))
+    assert metrics(a) == metrics(b) and len(metrics(a)) == 7  # 3 episodes, 2 training iterations, 2 evaluations
+    # a run stopped by SIGTERM: exit 143, a checkpoint of plain data, the metrics so far kept
+    proc = start_script(tmp_path / "c", *flags)
+    _, err = sigterm_after_first_episode(proc, tmp_path / "c" / "runs")
+    assert proc.returncode == 143, err[-2000:]
+    (c,) = (tmp_path / "c" / "runs").iterdir()
+    checkpoint = torch.load(c / "checkpoint.pt", weights_only=True)
+    assert {"args", "learner", "replay", "rng", "counters"} <= checkpoint.keys()
+    assert {"wm", "actor", "critic", "slow_critic", "wm_opt", "actor_opt", "critic_opt"} <= checkpoint["learner"].keys()
+    kept = metrics(c)
+    assert 1 <= len(kept) < 7 and kept == metrics(a)[:len(kept)]
+    # resumed: the same run directory, metrics appended, identical to the uninterrupted run
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "macd_mamujoco.py"), "--resume", str(c)],
+                         capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert metrics(c) == metrics(a)
+    assert len((c / "command.txt").read_text().splitlines()) == 2
+
+
+@pytest.fixture(scope="module")
+def saved_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("saved")
+    out = run_script(tmp, *TINY_FLAGS, "--save-model")
+    assert out.returncode == 0, out.stderr[-2000:]
+    (run_dir,) = (tmp / "runs").iterdir()
+    return run_dir
+
+
+def resume(run_dir, *flags):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "macd_mamujoco.py"), "--resume", str(run_dir), *flags],
+                          capture_output=True, text=True, cwd=ROOT, timeout=600)
+
+
+def test_eval_only_with_video_and_state_error_on_a_saved_run(saved_run, tmp_path):
+    run_dir = tmp_path / "run"
+    shutil.copytree(saved_run, run_dir)
+    before = (run_dir / "metrics.jsonl").read_text()
+    out = resume(run_dir, "--eval-only", "--eval-episodes", "2", "--capture-video", "--state-error-episodes", "1",
+                 "--state-error-horizon", "5")
+    assert out.returncode == 0 and "Traceback" not in out.stderr, out.stderr[-2000:]
+    (result,) = [json.loads(line) for line in (run_dir / "eval_only.jsonl").read_text().splitlines()]
+    assert result["global_step"] == 240 and math.isfinite(result["eval/episodic_return"])
+    assert (run_dir / "metrics.jsonl").read_text() == before  # evaluation only: no training, nothing appended
+    import imageio.v2 as imageio
+
+    with imageio.get_reader(str(run_dir / "videos" / "eval_only_240.mp4")) as video:
+        frames = [frame for frame in video]
+    assert len(frames) == 81 and frames[0].ndim == 3 and frames[0].std() > 0  # reset + 80 steps, not blank
+    assert len((run_dir / "state_error.csv").read_text().splitlines()) == 6
+
+
+@pytest.mark.parametrize("damage,flags,message", [
+    ("truncate", [], "is corrupt, truncated or more than plain data"),
+    ("garbage", [], "is corrupt, truncated or more than plain data"),
+    ("code", [], "is corrupt, truncated or more than plain data"),  # a pickle that would run os.system
+    (None, ["--hidden-dim", "64"], "was saved with --hidden-dim 32, but this run has 64"),
+    ("remove", [], "checkpoint.pt does not exist"),
+])
+def test_bad_checkpoint_is_one_line_error(saved_run, tmp_path, damage, flags, message):
+    run_dir = tmp_path / "run"
+    shutil.copytree(saved_run, run_dir)
+    path = run_dir / "checkpoint.pt"
+    if damage == "truncate":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    elif damage == "garbage":
+        path.write_bytes(os.urandom(4096))
+    elif damage == "code":
+        torch.save({"args": Exploit()}, path)
+    elif damage == "remove":
+        path.unlink()
+    before = sorted(p.name for p in run_dir.iterdir())
+    out = resume(run_dir, *flags)
+    assert out.returncode != 0 and message in out.stderr, out.stderr[-2000:]
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert sorted(p.name for p in run_dir.iterdir()) == before and not (tmp_path / "pwned").exists()
+
+
+class Exploit:
+    def __reduce__(self):
+        return os.system, ("touch pwned",)
+
+
+def test_non_finite_updates_are_skipped_counted_and_stop_the_run():
+    env = MaMuJoCo("HalfCheetah", "2x3", 0, max_episode_steps=5)
+    learner = Learner(Args(**TINY, max_nonfinite=3), env, torch.device("cpu"))
+    before = [p.clone() for p in learner.critic.parameters()]
+    first = next(learner.critic.parameters())
+    for _ in range(2):
+        learner.step("critic", learner.critic_opt, learner.critic.parameters(), first.sum() * math.nan)
+    assert all(torch.equal(p, q) for p, q in zip(before, learner.critic.parameters()))  # skipped
+    learner.step("critic", learner.critic_opt, learner.critic.parameters(), first.sum())  # a finite one: resets
+    assert learner.nonfinite == {"model": 0, "actor": 0, "critic": 2} and learner.nonfinite_in_a_row["critic"] == 0
+    assert not torch.equal(before[0], first)
+    with pytest.raises(FloatingPointError, match="3 non-finite critic updates in a row"):
+        for _ in range(3):
+            learner.step("critic", learner.critic_opt, learner.critic.parameters(), first.sum() * math.inf)
+
+
+def test_run_that_diverges_stops_with_a_message_and_a_checkpoint(tmp_path):
+    out = run_script(tmp_path, *TINY_FLAGS, "--model-lr", "1e20", "--max-nonfinite", "3")
+    assert out.returncode == 1 and "Traceback" not in out.stderr
+    assert "error: stopped at env step 80: 3 non-finite" in out.stderr.strip().splitlines()[-1]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert (run_dir / "checkpoint.pt").exists()
+
+
+def test_replay_state_round_trip_after_wrapping():
+    rep = Replay(5, 1, 1, 1, 1)
+    for t in range(7):  # wraps: holds steps 2..6, write position 2
+        rep.add(obs=[[t]], state=[t], prev_act=[[t]], reward=t, cont=1.0, first=0.0)
+    state = rep.state_dict(rep.pos, rep.size)
+    assert state["reward"].tolist() == [2, 3, 4, 5, 6]  # oldest first
+    for capacity in (5, 10):
+        other = Replay(capacity, 1, 1, 1, 1)
+        other.load_state_dict(state)
+        assert other.size == 5 and other.pos == 5 % capacity
+        a, b = (r.sample(np.random.default_rng(0), 8, 3, "cpu")["reward"] for r in (rep, other))
+        assert torch.equal(a, b)  # the same sequences from the same generator
+
+
+def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
+    for seed, values in ((1, [0.0, 2.0]), (2, [2.0, 4.0])):
+        run_dir = tmp_path / f"run{seed}"
+        run_dir.mkdir()
+        (run_dir / "args.json").write_text(json.dumps({"seed": seed, "credit": "macd", "exp_name": "x"}))
+        (run_dir / "metrics.jsonl").write_text("".join(json.dumps({"global_step": 10 * i, "charts/episodic_return": v})
+                                                       + "\n" for i, v in enumerate(values)))
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
+                          "--group-by", "credit", "--out", str(tmp_path / "c.png")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    # at step 10: mean of 2 and 4 = 3; t_{0.975, 1} * std(2, 4) / sqrt(2) = 12.706 * 1
+    assert "credit=macd: 2 runs, charts/episodic_return at step 10: 3 +- 12.71" in out.stdout
+    assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"

@@ -1,9 +1,12 @@
+import glob
 import inspect
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 import types
 
 import numpy as np
@@ -50,7 +53,8 @@ def test_shared_math_in_both_scripts(module):
 SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_return", "mlp", "with_agent_id",
           "AgentTransformer", "Critic", "credit_advantage", "coalition_actions", "macd_coalitions",
           "shapley_coalitions", "coma_actions", "ppo_actor_loss", "critic_loss", "state_error", "write_state_error",
-          "timed", "mean_logs"]
+          "timed", "mean_logs", "rng_states", "set_rng_states", "save_checkpoint", "load_checkpoint", "saved_args",
+          "write_json"]
 
 
 @pytest.mark.parametrize("name", SHARED)
@@ -348,7 +352,8 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     updates = [r for r in rows if "losses/model_pred_avail" in r]
     assert updates and all(math.isfinite(r["losses/actor"]) for r in updates)
     evals = [r for r in rows if "eval/win_rate" in r]
-    assert [r["global_step"] for r in evals] == [100, 200]
+    # at the first battle end after step 100 (the run may end inside a battle before a second one)
+    assert evals and evals[0]["global_step"] >= 100 and all(0 <= r["eval/win_rate"] <= 1 for r in evals)
 
 
 @pytest.mark.parametrize("extra", [["--credit", "rmco", "--state-error-episodes", "2", "--state-error-horizon", "8"],
@@ -376,3 +381,41 @@ def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
     out = run_script(tmp_path, *flags)
     assert out.returncode != 0 and message in out.stderr and "Traceback" not in out.stderr
     assert not (tmp_path / "runs").exists()
+
+
+# --- reproducible, resumable runs; video -----------------------------------------------------------------------------
+def metrics(run_dir):
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in r.items() if not k.startswith("time/") and k != "charts/SPS"} for r in rows]
+
+
+def test_same_seed_same_metrics_after_sigterm_and_resume_then_eval_video(tmp_path):
+    """Two runs of the same seed, the second stopped by SIGTERM after its first battle and resumed: identical
+    metrics (JAX keys, torch, numpy and the win-rate window all restored). Then --eval-only records a gif."""
+    flags = [*TINY_FLAGS, "--save-model"]
+    assert run_script(tmp_path / "a", *flags).returncode == 0
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "macd_smac.py"), "--runs-dir",
+                             str(tmp_path / "b" / "runs"), *flags], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    while not any(os.path.getsize(f) for f in glob.glob(str(tmp_path / "b" / "runs" / "*" / "metrics.jsonl"))):
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=600)
+    assert proc.returncode == 143
+    (a,), (b,) = ((tmp_path / n / "runs").iterdir() for n in ("a", "b"))
+    assert len(metrics(b)) < len(metrics(a))
+    script = [sys.executable, os.path.join(ROOT, "macd_smac.py"), "--resume", str(b)]
+    out = subprocess.run(script, capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert metrics(b) == metrics(a)
+    out = subprocess.run(script + ["--eval-only", "--eval-episodes", "1", "--capture-video"], capture_output=True,
+                         text=True, cwd=ROOT, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    (video,) = (b / "videos").iterdir()
+    from PIL import Image
+
+    steps = json.loads((b / "eval_only.jsonl").read_text())
+    with Image.open(video) as gif:
+        assert video.suffix == ".gif" and gif.n_frames >= 2
+    # the run ended inside a battle: the checkpoint, and so the evaluation, is from the last battle end
+    assert steps["global_step"] == max(r["global_step"] for r in metrics(a) if "charts/episodic_return" in r)

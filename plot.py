@@ -1,0 +1,104 @@
+"""Learning curves from run directories: the mean over seeds and its 95% confidence band, grouped by a flag.
+
+    python plot.py runs/* --metric eval/episodic_return --group-by credit --out credit.png
+
+Each run directory holds args.json and metrics.jsonl as the scripts write them. Runs are grouped by the value of
+--group-by in their args.json; within a group each run is interpolated linearly onto a common grid of env steps
+(where all of the group's runs have data), and the band is the 95% Student-t interval of the mean over the runs.
+Prints one line per group: runs, and the mean and interval at the last common step.
+"""
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Annotated
+
+import numpy as np
+import tyro
+
+# two-sided 95% quantiles of Student's t for 1..30 degrees of freedom; 1.96 beyond
+T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
+       2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042]
+
+
+@dataclass
+class Plot:
+    runs: Annotated[list[str], tyro.conf.Positional] = field(default_factory=list)
+    """run directories (runs/<run_name>)"""
+    metric: str = "charts/episodic_return"
+    """the metrics.jsonl key to draw"""
+    group_by: str | None = None
+    """the flag whose value groups the runs (e.g. credit, cf-horizon); none: one group per experiment name"""
+    out: str = "plot.png"
+    """the PNG to write"""
+    points: int = 100
+    """grid points of each curve"""
+    title: str | None = None
+    """the figure title (default: the metric)"""
+
+
+def read_run(run_dir: str, metric: str):
+    with open(os.path.join(run_dir, "args.json")) as f:
+        args = json.load(f)
+    steps, values = [], []
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        for line in f:
+            row = json.loads(line)
+            if metric in row:
+                steps.append(row["global_step"])
+                values.append(row[metric])
+    return args, np.array(steps, float), np.array(values, float)
+
+
+def mean_and_ci(curves: np.ndarray):
+    """Mean over the rows and the half-width of its 95% t interval (0 for a single run)."""
+    n = len(curves)
+    if n == 1:
+        return curves[0], np.zeros(curves.shape[1])
+    t = T95[n - 2] if n - 1 <= len(T95) else 1.96
+    return curves.mean(0), t * curves.std(0, ddof=1) / math.sqrt(n)
+
+
+def main(p: Plot) -> None:
+    groups = {}
+    for run_dir in p.runs:
+        try:
+            args, steps, values = read_run(run_dir, p.metric)
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{run_dir} is not a readable run directory ({type(e).__name__})") from None
+        if len(steps) == 0:
+            raise ValueError(f"{run_dir}/metrics.jsonl has no {p.metric!r}")
+        key = p.group_by.replace("-", "_") if p.group_by else "exp_name"
+        if key not in args:
+            raise ValueError(f"--group-by {p.group_by!r} is not a flag of {run_dir}")
+        groups.setdefault(args[key], []).append((steps, values))
+    if not groups:
+        raise ValueError("no run directories given")
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    label = p.group_by or "exp_name"
+    for value, runs in sorted(groups.items(), key=lambda kv: str(kv[0])):
+        lo, hi = max(s[0] for s, _ in runs), min(s[-1] for s, _ in runs)
+        grid = np.linspace(lo, hi, p.points) if hi > lo else np.array([hi])
+        mean, ci = mean_and_ci(np.stack([np.interp(grid, s, v) for s, v in runs]))
+        ax.plot(grid, mean, label=f"{label}={value} ({len(runs)})")
+        ax.fill_between(grid, mean - ci, mean + ci, alpha=0.25)
+        print(f"{label}={value}: {len(runs)} runs, {p.metric} at step {int(grid[-1])}: {mean[-1]:.4g} +- {ci[-1]:.4g}")
+    ax.set(xlabel="env steps", ylabel=p.metric, title=p.title or p.metric)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(p.out, dpi=120)
+    print(f"wrote {p.out}")
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(Plot))
+    except ValueError as e:
+        sys.exit(f"error: {e}")
