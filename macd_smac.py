@@ -149,6 +149,9 @@ class Args:
     """initial entropy bonus (authors' code)"""
     ent_decay: float = 0.99998
     """entropy bonus multiplied by this after every actor update (authors' code)"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """bf16: imagination and counterfactual rollouts (no gradients) autocast to bfloat16, 1.3x faster with AMX here;
+    heads, latent and action distributions, and every update stay fp32 (README, Performance)"""
     adv_norm: Literal["std", "return-range"] = "std"
     """scale of the Eq. 9 advantages (paper silent): "std" as the authors' code; "return-range" as DreamerV3,
     max(1, P95 - P5 of the Eq. 8 targets), which does not magnify near-zero advantages (README, Measurements)"""
@@ -251,7 +254,7 @@ class TwoHot(nn.Module):
         return target
 
     def decode(self, logits):
-        return symexp(torch.softmax(logits, -1) @ self.bins)
+        return symexp((torch.softmax(logits.float(), -1) * self.bins).sum(-1))  # fp32 also under bf16 autocast
 
     def loss(self, logits, y):
         """-ln p(y | logits): cross-entropy against twohot(symlog(y))."""
@@ -356,7 +359,7 @@ class WorldModel(nn.Module):
 
     def logits(self, raw):
         """(..., S*C) -> (..., S, C) log-probabilities with 1% unimix (DreamerV3)."""
-        probs = torch.softmax(raw.unflatten(-1, (self.groups, self.classes)), -1)
+        probs = torch.softmax(raw.float().unflatten(-1, (self.groups, self.classes)), -1)
         return torch.log((1 - self.unimix) * probs + self.unimix / self.classes)
 
     def sample(self, logits, uniform=None):
@@ -381,9 +384,8 @@ class WorldModel(nn.Module):
         """One posterior step on real data; h, z, a are zeroed where an episode starts (first = 1)."""
         keep = (1.0 - first).view(-1, 1, 1)
         h = self.recurrent(h * keep, z * keep, a * keep)
-        prior = self.logits(self.prior_net(h))
         post = self.logits(self.post_net(torch.cat([h, embed], -1)))  # representation model q(z | h, o)
-        return h, self.sample(post), prior, post
+        return h, self.sample(post), post
 
     def embed(self, obs):
         return self.encoder(with_agent_id(symlog(obs)))
@@ -394,9 +396,10 @@ class WorldModel(nn.Module):
         h, z = self.initial(obs.shape[1], obs.device)
         out = []
         for t in range(obs.shape[0]):
-            h, z, prior, post = self.obs_step(h, z, prev_act[t], embed[t], first[t])
-            out.append((h, z, prior, post))
-        return [torch.stack(v) for v in zip(*out)]
+            h, z, post = self.obs_step(h, z, prev_act[t], embed[t], first[t])
+            out.append((h, z, post))
+        h, z, post = (torch.stack(v) for v in zip(*out))
+        return h, z, self.logits(self.prior_net(h)), post  # the prior of every step at once: it needs only h
 
     def features(self, h, z):
         """Centralized trunk: Transformer over all agents' x_{i,t}, mean-pooled into one system feature."""
@@ -405,7 +408,7 @@ class WorldModel(nn.Module):
     def reward_cont(self, h, z):
         """Predicted team reward r_t and continuation probability c_t from the joint model state x_t."""
         f = self.features(h, z)
-        return self.twohot.decode(self.reward_head(f)), torch.sigmoid(self.cont_head(f)).squeeze(-1)
+        return self.twohot.decode(self.reward_head(f)), torch.sigmoid(self.cont_head(f).float()).squeeze(-1)
 
     def avail(self, h, z):
         """Predicted available actions (..., N, A): probability > 0.5, and the likeliest one always, so that an
@@ -459,7 +462,7 @@ class Actor(nn.Module):
 
     def log_probs(self, x, avail):
         """log pi_i(. | x_i) over all actions, -inf where unavailable; avail is a bool mask (..., N, A)."""
-        probs = torch.softmax(self.net(with_agent_id(x)).masked_fill(~avail, -torch.inf), -1)
+        probs = torch.softmax(self.net(with_agent_id(x)).float().masked_fill(~avail, -torch.inf), -1)
         probs = (1 - self.unimix) * probs + self.unimix * avail / avail.sum(-1, keepdim=True)
         return torch.where(avail, torch.log(torch.where(avail, probs, 1.0)), -torch.inf)  # no log(0) in backward
 
@@ -717,6 +720,10 @@ class Learner:
         if self.nonfinite_in_a_row[name] >= self.args.max_nonfinite:
             raise FloatingPointError(f"{self.nonfinite_in_a_row[name]} non-finite {name} updates in a row")
 
+    def rollout_precision(self):
+        """--precision for the rollouts that need no gradient (imagination, counterfactual)."""
+        return torch.autocast(self.device.type, torch.bfloat16, enabled=self.args.precision == "bf16")
+
     def train_model(self, replay: Replay, rng):
         """Algorithm 1 lines 6-10."""
         args, logs = self.args, []
@@ -731,7 +738,7 @@ class Learner:
         """Algorithm 1 lines 13-15: posterior start states from replay, an imagined rollout, Eq. 8 targets.
         Returns the H * B imagined states (flattened) with their actions, old log-probs, targets and weights."""
         args = self.args
-        with torch.inference_mode():
+        with torch.inference_mode(), self.rollout_precision():
             batch = replay.sample(rng, args.imag_batch_size, args.seq_len, self.device)
             h0, z0 = self.wm.observe(batch["obs"], batch["prev_act"], batch["first"])[:2]
             traj = imagine(self.wm, self.actor, h0.flatten(0, 1), z0.flatten(0, 1), args.imag_horizon)
@@ -740,7 +747,8 @@ class Learner:
             # states after a predicted termination carry no weight (DreamerV3)
             traj["weight"] = torch.cat([torch.ones_like(traj["cont"][:1]), traj["cont"][:-1]]).cumprod(0)
         H = args.imag_horizon  # x_H only bootstraps; (H, B, ...) -> (H*B, ...), cloned out of inference mode
-        return {k: traj[k][:H].flatten(0, 1).clone() for k in ("h", "z", "a", "u", "logp", "target", "weight", "avail")}
+        out = {k: traj[k][:H].flatten(0, 1) for k in ("h", "z", "a", "u", "logp", "target", "weight", "avail")}
+        return {k: (v.float() if v.is_floating_point() else v).clone() for k, v in out.items()}  # fp32 for the updates
 
     def advantages(self, d):
         """Algorithm 1 line 17: the --credit rule's advantages (H*B, N) for every imagined state with the up-to-date
@@ -766,7 +774,8 @@ class Learner:
             else:  # Eq. 9 or Eq. 4
                 masks, plus, minus, weight = coalitions
                 first = coalition_actions(a, masks, self.default_action)
-            q = counterfactual_q(self.wm, self.actor, self.slow_critic, h, z, first, args.cf_horizon, args.gamma)
+            with self.rollout_precision():
+                q = counterfactual_q(self.wm, self.actor, self.slow_critic, h, z, first, args.cf_horizon, args.gamma)
             out.append(credit_advantage(q, plus, minus, weight))
         return torch.cat(out).clone(), len(d["a"]) * branches
 

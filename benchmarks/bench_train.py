@@ -1,0 +1,222 @@
+"""Training-speed harness: each phase of Algorithm 1 at the scripts' default (paper) settings, against this machine's
+matrix-multiply peak, in one run.
+
+    python benchmarks/bench_train.py                 # every case (about 15 minutes on 2 CPU cores)
+    python benchmarks/bench_train.py --quick         # a smoke test of the harness, under 2 minutes
+    python benchmarks/bench_train.py --precision bf16 --cases mamujoco:HalfCheetah/2x3:macd:8
+
+A case is script:environment:credit:H_c (environment: scenario/agent_conf or a SMAX map). Each case runs in its own
+process (so that its peak memory is its own): it fills the replay buffer with real random-action steps, measures
+data collection with the policy (posterior filter and actor on every step), then --model-updates world-model
+updates, one imagination epoch of --imag-batch-size replayed sequences, one PPO epoch of credit computation and
+PPO updates. FLOPs are counted by torch's FlopCounterMode (matrix products and attention). The default iteration
+(the scripts' epochs and imagination batch) is estimated by scaling the measured phases linearly; the counts
+of the estimate are printed with it. Ratios between cases are measured in the same run.
+"""
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+from torch.utils.flop_counter import FlopCounterMode
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+FULL = ["mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:8", "mamujoco:HalfCheetah/2x3:macd:20",
+        "mamujoco:HalfCheetah/2x3:rmco:8", "mamujoco:Ant/4x2:macd:8", "mamujoco:HalfCheetah/6x1:macd:8",
+        "smac:2s3z:macd:8", "smac:2s3z:rmco:8"]
+QUICK = ["mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:8", "mamujoco:HalfCheetah/2x3:rmco:8",
+         "smac:3m:macd:8"]
+
+
+@dataclass
+class Bench:
+    cases: list[str] = field(default_factory=lambda: list(FULL))
+    """script:environment:credit:H_c of each case"""
+    quick: bool = False
+    """the smoke-test cases and sizes: a few small measurements, not figures to report"""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """--precision of the scripts (bf16: the rollouts without gradients autocast to bfloat16)"""
+    imag_batch_size: int = 2
+    """replayed sequences of the measured imagination epoch (scaled to the script's default)"""
+    model_updates: int = 5
+    """world-model updates measured (scaled to the script's --model-epochs)"""
+    collect_steps: int = 300
+    """env steps of the measured data collection with the policy"""
+    compare_precision: bool = False
+    """instead of the cases: bf16 against fp32 advantages on the same imagined states and random numbers"""
+    case: str | None = None
+    """(internal) run this one case and print its figures as JSON"""
+
+
+def matmul_peak(dtype) -> float:
+    """GFLOP/s of a 2048^3 matrix product in this process (all of torch's threads)."""
+    a, b = torch.randn(2048, 2048, dtype=dtype), torch.randn(2048, 2048, dtype=dtype)
+    for _ in range(2):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(5):
+        a @ b
+    return 5 * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
+
+
+def flops(fn) -> float:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def measure(bench: Bench, case: str) -> dict:
+    from time_iteration import fill_replay
+
+    script, env_name, credit, hc = case.split(":")
+    discrete = script == "smac"
+    macd = __import__(f"macd_{script}")
+    defaults = macd.Args()
+    if discrete:
+        defaults = replace(defaults, map_name=env_name)
+        macd.check_args(defaults)  # sets the map's Table 1 budget
+        env = macd.make_env(env_name, "smax", 0)
+    else:
+        scenario, conf = env_name.split("/")
+        defaults = replace(defaults, scenario=scenario, agent_conf=conf)
+        env = macd.MaMuJoCo(scenario, conf, defaults.agent_obsk, defaults.max_episode_steps)
+    args = replace(defaults, credit=credit, cf_horizon=int(hc), precision=bench.precision,
+                   imag_batch_size=bench.imag_batch_size, imag_epochs=1, ppo_epochs=1, model_epochs=bench.model_updates)
+    rng = np.random.default_rng(0)
+    torch.manual_seed(0)
+    replay, _ = fill_replay(macd, args, env, rng)
+    learner = macd.Learner(args, env, torch.device("cpu"))
+    # data collection with the policy: posterior filter + actor every step, then the environment
+    h, z = learner.wm.initial(1, torch.device("cpu"))
+    obs, _, *avail = env.reset()
+    prev_act, first = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0
+    t0 = time.perf_counter()
+    for _ in range(bench.collect_steps):
+        if discrete:
+            h, z, prev_act = macd.policy_step(learner.wm, learner.actor, h, z, obs, prev_act, first, avail[0])
+            obs, _, avail[0], _, terminated, truncated, _ = env.step(prev_act.argmax(-1))
+        else:
+            h, z, prev_act = macd.policy_step(learner.wm, learner.actor, h, z, obs, prev_act, first)
+            obs, _, _, terminated, truncated = env.step(prev_act)
+        first = 0.0
+        if terminated or truncated:
+            obs, _, *avail = env.reset()
+            h, z, first = *learner.wm.initial(1, torch.device("cpu")), 1.0
+    collect_sps = bench.collect_steps / (time.perf_counter() - t0)
+
+    batch = replay.sample(rng, args.model_batch_size, args.seq_len, "cpu")
+    model_flop = flops(lambda: learner.wm.loss(batch, args)[0].backward())
+    times = {}
+    with macd.timed(times, "model"):
+        learner.train_model(replay, rng)
+    with macd.timed(times, "imagination"):
+        d = learner.imagination_batch(replay, rng)
+    with macd.timed(times, "credit"):
+        adv, rollouts = learner.advantages(d)
+    small = {k: v[:256] for k, v in d.items()}
+    learner.args = replace(args, precision="fp32")  # the same count; FlopCounterMode trips over autocast's GRU
+    credit_flop = flops(lambda: learner.advantages(small)) * len(adv) / 256
+    learner.args = args
+    with macd.timed(times, "ppo"):
+        for mb in torch.randperm(len(adv)).split(args.ppo_minibatch_size):
+            learner.ppo_update(d, adv / (adv.std() + 1e-8), mb)
+    scale = defaults.imag_batch_size / args.imag_batch_size
+    per_update = times["model"] / args.model_epochs
+    iteration = {"model": defaults.model_epochs * per_update, "imagination": defaults.imag_epochs * scale
+                 * times["imagination"], "credit": defaults.imag_epochs * defaults.ppo_epochs * scale * times["credit"],
+                 "ppo": defaults.imag_epochs * defaults.ppo_epochs * scale * times["ppo"]}
+    bytes_per_step = sum(v[0].nbytes for v in replay.data.values())
+    return {"case": case, "N": env.n_agents, "collect_sps": collect_sps, "model_update_ms": 1000 * per_update,
+            "model_gflops": model_flop / per_update / 1e9, "imagination_ms": 1000 * times["imagination"],
+            "credit_ms": 1000 * times["credit"], "credit_gflops": credit_flop / times["credit"] / 1e9 if rollouts else 0,
+            "ppo_ms": 1000 * times["ppo"], "iteration_s": iteration, "branch_rollouts": rollouts,
+            "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20, "replay_bytes_per_step":
+            bytes_per_step}
+
+
+def compare_precision():
+    """Eq. 9 advantages of HalfCheetah 2x3 at the defaults (600 imagined states of one replayed sequence, a world
+    model after 30 updates on random-action data) in bf16 and fp32 with the same random numbers, against two fp32
+    computations with different random numbers (the Monte-Carlo noise of the rollouts)."""
+    import macd_mamujoco as macd
+    from time_iteration import fill_replay
+
+    env = macd.MaMuJoCo("HalfCheetah", "2x3", 0, 1000)
+    args = macd.Args(imag_batch_size=1, model_epochs=30)
+    rng = np.random.default_rng(0)
+    replay, _ = fill_replay(macd, args, env, rng)
+    torch.manual_seed(0)
+    learner = macd.Learner(args, env, torch.device("cpu"))
+    learner.train_model(replay, rng)
+    d = learner.imagination_batch(replay, rng)
+    adv = {}
+    for precision, seed in (("fp32", 1), ("bf16", 1), ("fp32", 2)):
+        learner.args = replace(args, precision=precision)
+        torch.manual_seed(seed)
+        t0 = time.perf_counter()
+        adv[precision, seed] = learner.advantages(d)[0].flatten()
+        print(f"{precision}, random numbers {seed}: {time.perf_counter() - t0:.2f} s")
+    ref = adv["fp32", 1]
+    for name, other in (("bf16, same random numbers", adv["bf16", 1]), ("fp32, other random numbers", adv["fp32", 2])):
+        print(f"{name}: difference {100 * (other - ref).std() / ref.std():.0f} % of the advantages' std, correlation "
+              f"{torch.corrcoef(torch.stack([ref, other]))[0, 1]:.2f}, same sign {100 * ((other > 0) == (ref > 0)).float().mean():.0f} %")
+
+
+def main(bench: Bench):
+    if bench.compare_precision:
+        return compare_precision()
+    if bench.case:
+        print(json.dumps(measure(bench, bench.case)))
+        return
+    if bench.quick:
+        bench = replace(bench, cases=QUICK, imag_batch_size=1, model_updates=2, collect_steps=100)
+    peak32 = matmul_peak(torch.float32)
+    peak16 = matmul_peak(torch.bfloat16)
+    peak = peak16 if bench.precision == "bf16" else peak32
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, precision {bench.precision}; matmul peak "
+          f"fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s")
+    print("| case | N | collect steps/s | model update ms (GFLOP/s, % peak) | imagination ms | credit ms "
+          "(GFLOP/s, % peak) | PPO ms | default iteration s (model / imag / credit / PPO) | peak RSS GB | "
+          "replay B/step |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    results = {}
+    flags = ["--precision", bench.precision, "--imag-batch-size", str(bench.imag_batch_size), "--model-updates",
+             str(bench.model_updates), "--collect-steps", str(bench.collect_steps)]
+    for case in bench.cases:
+        out = subprocess.run([sys.executable, __file__, "--case", case, *flags], capture_output=True, text=True)
+        if out.returncode:
+            sys.exit(f"error: case {case} failed: {(out.stderr.strip().splitlines() or [''])[-1]}")
+        r = results[case] = json.loads(out.stdout.strip().splitlines()[-1])
+        it = r["iteration_s"]
+        print(f"| {case} | {r['N']} | {r['collect_sps']:.0f} | {r['model_update_ms']:.0f} ({r['model_gflops']:.0f}, "
+              f"{100 * r['model_gflops'] / peak:.0f} %) | {r['imagination_ms']:.0f} | {r['credit_ms']:.0f} "
+              f"({r['credit_gflops']:.0f}, {100 * r['credit_gflops'] / peak:.0f} %) | {r['ppo_ms']:.0f} | "
+              f"{sum(it.values()):.0f} ({it['model']:.0f} / {it['imagination']:.0f} / {it['credit']:.0f} / "
+              f"{it['ppo']:.0f}) | {r['peak_rss_gb']:.2f} | {r['replay_bytes_per_step']} |", flush=True)
+    print(f"measured per case: {bench.model_updates} world-model updates, {bench.imag_batch_size} replayed sequences; "
+          "default iteration = model_epochs updates + imag_epochs x (imagination + ppo_epochs x (credit + PPO)) at "
+          "each script's default imagination batch")
+    one, twenty = "mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:20"
+    if one in results and twenty in results:
+        ratio = sum(results[twenty]["iteration_s"].values()) / sum(results[one]["iteration_s"].values())
+        print(f"time(H_c = 20) / time(H_c = 1) per iteration, HalfCheetah 2x3: {ratio:.1f} (paper, Fig. 6: 5)")
+    main_case = "mamujoco:HalfCheetah/2x3:macd:8"
+    if main_case in results:
+        r = results[main_case]
+        hours = 100 * (sum(r["iteration_s"].values()) + 1000 / r["collect_sps"]) / 3600
+        print(f"HalfCheetah 2x3 at the defaults, 100k env steps (100 episodes of 1000 steps): about {hours:.1f} h "
+              f"(target 3 h); replay of 100k steps: {100_000 * r['replay_bytes_per_step'] / 2 ** 20:.0f} MiB")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Bench))

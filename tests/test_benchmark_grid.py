@@ -1,0 +1,59 @@
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ("--total-timesteps 160 --max-episode-steps 80 --learning-starts 80 --eval-interval 160 --eval-episodes 1 "
+        "--model-epochs 1 --model-batch-size 4 --seq-len 8 --imag-epochs 1 --imag-batch-size 1 --imag-horizon 3 "
+        "--ppo-epochs 1 --ppo-minibatch-size 16 --hidden-dim 16 --deter-dim 16 --stoch-groups 2 --stoch-classes 4 "
+        "--heads 2 --ff-dim 32 --cf-horizon 2")
+
+
+def grid(tmp_path, *flags):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "benchmark.py"), "--runs-root", str(tmp_path / "runs"),
+                           f"--extra={TINY}", "--cpus-per-run", "1", "--max-concurrent", "2", *flags],
+                          capture_output=True, text=True, cwd=ROOT, timeout=900)
+
+
+def test_grid_on_local_ray_table_retries_and_skips(tmp_path):
+    name = f"test_grid_{os.getpid()}"
+    results = os.path.join(ROOT, "benchmarks", "results", name)
+    flags = ["--name", name, "--variants", "credit=macd,rmco", "--seeds", "1", "2"]
+    try:
+        out = grid(tmp_path, *flags)  # 2 variants x 2 seeds
+        assert out.returncode == 0, out.stderr[-3000:]
+        table = open(os.path.join(results, "table.md")).read()
+        assert "| HalfCheetah/2x3 | credit-macd | 2 |" in table and "| HalfCheetah/2x3 | credit-rmco | 2 |" in table
+        assert os.path.isfile(os.path.join(results, "HalfCheetah-2x3.png"))
+        folders = sorted(os.listdir(tmp_path / "runs" / name))
+        assert len(folders) == 4 and all(os.path.isfile(tmp_path / "runs" / name / f / "DONE") for f in folders)
+        # the same grid again: every run is skipped, nothing new is written
+        again = grid(tmp_path, *flags)
+        assert again.returncode == 0 and "4 runs, 4 finished already (skipped)" in again.stdout
+        assert all(len(os.listdir(tmp_path / "runs" / name / f)) == 2 for f in folders)  # DONE + one run directory
+        # a run made to fail (--cf-horizon -1): retried once, then reported with its error, exit status 1
+        bad = grid(tmp_path, "--name", name + "_bad", "--variants", "cf_horizon=2,-1", "--seeds", "1", "--retries", "1")
+        assert bad.returncode == 1
+        assert "failed (exit 1), retrying: HalfCheetah/2x3 cf_horizon--1 seed 1" in bad.stdout
+        bad_table = open(os.path.join(results + "_bad", "table.md")).read()
+        assert "## Failed runs" in bad_table and "--cf-horizon must be >= 0" in bad_table
+        assert "| HalfCheetah/2x3 | cf_horizon-2 | 1 |" in bad_table
+    finally:
+        shutil.rmtree(results, ignore_errors=True)
+        shutil.rmtree(results + "_bad", ignore_errors=True)
+
+
+@pytest.mark.parametrize("flags,message", [
+    (["--script", "macd_atari"], "unknown --script 'macd_atari'"),
+    (["--variants", "creditt=macd"], "variant key 'creditt' is not a flag of macd_mamujoco.py"),
+    (["--env-ids", "HalfCheetah/3x2"], "--agent-conf '3x2' is not one of HalfCheetah's"),
+    (["--grid", "/nonexistent.yaml"], "error:"),
+])
+def test_bad_grid_is_refused_before_ray_starts(tmp_path, flags, message):
+    out = grid(tmp_path, *flags)
+    assert out.returncode == 1 and message in out.stderr and "Traceback" not in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()

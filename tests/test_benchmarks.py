@@ -1,0 +1,18 @@
+import os
+import subprocess
+import sys
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_bench_train_quick_measures_every_phase_of_every_case():
+    """The harness's smoke test (its figures are printed, never asserted: these machines are noisy)."""
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "bench_train.py"), "--quick"],
+                         capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [line.split("|")[1:-1] for line in out.stdout.splitlines() if line.startswith("| mamujoco:")
+            or line.startswith("| smac:")]
+    assert [r[0].strip() for r in rows] == ["mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:8",
+                                            "mamujoco:HalfCheetah/2x3:rmco:8", "smac:3m:macd:8"]
+    assert all(len(r) == 10 for r in rows)
+    assert "matmul peak fp32" in out.stdout and "100k env steps" in out.stdout
