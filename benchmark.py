@@ -151,7 +151,7 @@ def launch(g: Grid, runs: list[dict]) -> list[dict]:
              include_dashboard=False, **({} if g.address else {"num_cpus": max(g.cpus_per_run * g.max_concurrent, 1)}))
     task = ray.remote(attempt).options(num_cpus=g.cpus_per_run, num_gpus=g.gpus_per_run)
     threads = max(1, int(g.cpus_per_run))
-    todo = [(run, 0) for run in runs]
+    todo = [(run, 0) for run in sorted(runs, key=lambda r: r["seed"])]  # seed 1 of every variant first
     pending, failed = {}, []
     while todo or pending:
         while todo and len(pending) < g.max_concurrent:

@@ -1082,6 +1082,8 @@ if __name__ == "__main__":
         if args.track:
             wandb.finish()
 
+    from tqdm import tqdm
+
     stop = []  # the signal that asked the run to stop
 
     def on_signal(signum, frame):
@@ -1094,12 +1096,11 @@ if __name__ == "__main__":
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
 
-    from tqdm import tqdm
-
     global_step = counters["global_step"]
     progress = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True, mininterval=1.0)
     start_time, start_step = time.time(), global_step
-    at_boundary = saved = boundary()
+    at_boundary = boundary()
+    saved = at_boundary if checkpoint else None  # what checkpoint.pt holds
     while global_step < args.total_timesteps and not stop:
         obs, state = env.reset()  # Algorithm 1, line 2: an episode in the real environment
         prev_act = np.zeros((env.n_agents, env.act_dim), np.float32)
