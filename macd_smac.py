@@ -953,7 +953,8 @@ def rng_states(rng, envs) -> dict:
 def set_rng_states(states: dict, rng, envs):
     random.setstate(states["python"])
     np_state = states["numpy"]
-    np.random.set_state(np_state | {"state": np_state["state"] | {"key": np.array(np_state["state"]["key"], np.uint32)}})
+    key = np.array(np_state["state"]["key"], np.uint32)
+    np.random.set_state(np_state | {"state": np_state["state"] | {"key": key}})
     rng.bit_generator.state = states["rng"]
     torch.set_rng_state(states["torch"])
     if states["cuda"]:
@@ -982,7 +983,8 @@ def load_checkpoint(run_dir: str, args: Args) -> dict:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
         saved = checkpoint["args"]
     except Exception as e:  # truncated zip, garbage, a pickle of code objects: torch raises many kinds
-        raise ValueError(f"{path} is corrupt, truncated or more than plain data ({type(e).__name__}); it cannot be loaded") from None
+        raise ValueError(f"{path} is corrupt, truncated or more than plain data ({type(e).__name__}); it cannot be "
+                         "loaded") from None
     for name in MUST_MATCH:
         if saved[name] != getattr(args, name):
             raise ValueError(f"{path} was saved with --{name.replace('_', '-')} {saved[name]}, but this run has "
@@ -996,7 +998,8 @@ def saved_args(run_dir: str) -> Args:
         with open(os.path.join(run_dir, "args.json")) as f:
             return Args(**json.load(f))
     except (OSError, ValueError, TypeError) as e:
-        raise ValueError(f"--resume {run_dir}: no readable args.json of this script there ({type(e).__name__})") from None
+        raise ValueError(f"--resume {run_dir}: no readable args.json of this script there "
+                         f"({type(e).__name__})") from None
 
 
 def write_json(path: str, obj):
@@ -1089,8 +1092,8 @@ if __name__ == "__main__":
                 "counters": copy.deepcopy(counters)}
 
     def save(at):
-        save_checkpoint(run_dir, {"args": asdict(args), "learner": learner.state_dict(),
-                                  "replay": replay.state_dict(*at["replay"]), "rng": at["rng"], "counters": at["counters"]})
+        save_checkpoint(run_dir, {"args": asdict(args), "learner": learner.state_dict(), "rng": at["rng"],
+                                  "replay": replay.state_dict(*at["replay"]), "counters": at["counters"]})
 
     def close():
         progress.close()
@@ -1131,7 +1134,8 @@ if __name__ == "__main__":
             if global_step <= args.learning_starts:  # uniform among the available actions
                 action = np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
             obs, state, avail, reward, terminated, truncated, won = env.step(action.argmax(-1))
-            ep_return, ep_len, prev_act, first, done = ep_return + reward, ep_len + 1, action, 0.0, terminated or truncated
+            ep_return, ep_len, prev_act, first = ep_return + reward, ep_len + 1, action, 0.0
+            done = terminated or truncated
             replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated), first=0.0,
                        avail=avail)
             progress.update(1)

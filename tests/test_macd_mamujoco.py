@@ -632,3 +632,34 @@ def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
     # at step 10: mean of 2 and 4 = 3; t_{0.975, 1} * std(2, 4) / sqrt(2) = 12.706 * 1
     assert "credit=macd: 2 runs, charts/episodic_return at step 10: 3 +- 12.71" in out.stdout
     assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_dide_maps_local_observations_onto_the_global_state():
+    """Fig. 5b for DIDE: the observation -> state map of the world model, fed the true local observations, gives
+    back the true global state (entries seen by several agents averaged)."""
+    for conf in ("2x3", "6x1"):
+        env = MaMuJoCo("HalfCheetah", conf, 0, max_episode_steps=5)
+        learner = Learner(Args(**TINY, world_model="dide"), env, torch.device("cpu"))
+        obs, state = env.reset(seed=0)
+        obs, state, *_ = env.step(np.ones((env.n_agents, env.act_dim), np.float32) * 0.5)
+        mapped = torch.as_tensor(obs).flatten() @ learner.wm.obs_to_state
+        assert torch.allclose(mapped, torch.as_tensor(state), atol=1e-6)
+
+
+def test_bf16_precision_autocasts_only_the_gradient_free_rollouts():
+    env = MaMuJoCo("HalfCheetah", "2x3", 0, max_episode_steps=5)
+    learner = Learner(Args(**TINY, precision="bf16", seq_len=8, imag_batch_size=2, imag_horizon=3), env, torch.device("cpu"))
+    seen = []
+    img_step = learner.wm.img_step
+
+    def spy(*a, **k):
+        seen.append(torch.is_autocast_enabled("cpu"))
+        return img_step(*a, **k)
+
+    learner.wm.img_step = spy
+    d = learner.imagination_batch(fill_replay(env, 30), np.random.default_rng(0))
+    adv, _ = learner.advantages(d)
+    assert seen and all(seen)  # imagination and counterfactual steps ran under bf16 autocast ...
+    assert all(v.dtype in (torch.float32, torch.bool) for v in d.values()) and adv.dtype == torch.float32
+    learner.ppo_update(d, adv, torch.arange(len(adv)))  # ... and the updates take fp32 inputs outside it
+    assert not torch.is_autocast_enabled("cpu")
