@@ -5,7 +5,8 @@
 Each run directory holds args.json and metrics.jsonl as the scripts write them. Runs are grouped by the value of
 --group-by in their args.json; within a group each run is interpolated linearly onto a common grid of env steps
 (where all of the group's runs have data), and the band is the 95% Student-t interval of the mean over the runs.
-Prints one line per group: runs, and the mean and interval at the last common step.
+Prints one line per group: runs, and the mean and interval at the last common step. With --metric state_error,
+the curves are each run's state_error.csv (Fig. 5b: global-state error against the imagination horizon).
 """
 import json
 import math
@@ -27,7 +28,7 @@ class Plot:
     runs: Annotated[list[str], tyro.conf.Positional] = field(default_factory=list)
     """run directories (runs/<run_name>)"""
     metric: str = "charts/episodic_return"
-    """the metrics.jsonl key to draw"""
+    """the metrics.jsonl key to draw, or state_error (each run's state_error.csv, Fig. 5b)"""
     group_by: str | None = None
     """the flag whose value groups the runs (e.g. credit, cf-horizon); none: one group per experiment name"""
     out: str = "plot.png"
@@ -39,8 +40,12 @@ class Plot:
 
 
 def read_run(run_dir: str, metric: str):
+    """The run's args and its (x, value) points: env steps and the metric, or horizons and the state error."""
     with open(os.path.join(run_dir, "args.json")) as f:
         args = json.load(f)
+    if metric == "state_error":
+        table = np.loadtxt(os.path.join(run_dir, "state_error.csv"), delimiter=",", skiprows=1, ndmin=2)
+        return args, table[:, 0], table[:, 1]
     steps, values = [], []
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         for line in f:
@@ -83,14 +88,17 @@ def main(p: Plot) -> None:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     label = p.group_by or "exp_name"
+    xlabel = "imagination horizon" if p.metric == "state_error" else "env steps"
+    ylabel = "global-state MSE" if p.metric == "state_error" else p.metric
     for value, runs in sorted(groups.items(), key=lambda kv: str(kv[0])):
         lo, hi = max(s[0] for s, _ in runs), min(s[-1] for s, _ in runs)
         grid = np.linspace(lo, hi, p.points) if hi > lo else np.array([hi])
         mean, ci = mean_and_ci(np.stack([np.interp(grid, s, v) for s, v in runs]))
         ax.plot(grid, mean, label=f"{label}={value} ({len(runs)})")
         ax.fill_between(grid, mean - ci, mean + ci, alpha=0.25)
-        print(f"{label}={value}: {len(runs)} runs, {p.metric} at step {int(grid[-1])}: {mean[-1]:.4g} +- {ci[-1]:.4g}")
-    ax.set(xlabel="env steps", ylabel=p.metric, title=p.title or p.metric)
+        print(f"{label}={value}: {len(runs)} runs, {p.metric} at {xlabel} {int(grid[-1])}: {mean[-1]:.4g} +- "
+              f"{ci[-1]:.4g}")
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=p.title or p.metric)
     ax.legend()
     fig.tight_layout()
     fig.savefig(p.out, dpi=120)

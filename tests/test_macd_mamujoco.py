@@ -630,8 +630,16 @@ def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
                           "--group-by", "credit", "--out", str(tmp_path / "c.png")], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     # at step 10: mean of 2 and 4 = 3; t_{0.975, 1} * std(2, 4) / sqrt(2) = 12.706 * 1
-    assert "credit=macd: 2 runs, charts/episodic_return at step 10: 3 +- 12.71" in out.stdout
+    assert "credit=macd: 2 runs, charts/episodic_return at env steps 10: 3 +- 12.71" in out.stdout
     assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
+    # Fig. 5b: each run's state_error.csv, error against the imagination horizon
+    for seed, errors in ((1, [1.0, 3.0]), (2, [2.0, 5.0])):
+        (tmp_path / f"run{seed}" / "state_error.csv").write_text(
+            "horizon,mse,ci95,episodes\n" + "".join(f"{k + 1},{e},0,1\n" for k, e in enumerate(errors)))
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
+                          "--metric", "state_error", "--out", str(tmp_path / "e.png")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "exp_name=x: 2 runs, state_error at imagination horizon 2: 4 +- 12.71" in out.stdout
 
 
 def test_dide_maps_local_observations_onto_the_global_state():
