@@ -8,7 +8,8 @@ Every run is a subprocess of the script exactly as a user types it (nothing in t
 --save-model, in its own folder runs/<grid>/<env>__<variant>__<seed>/ holding the usual run directory. A failed run
 is retried --retries times (resuming from its checkpoint) and then reported with its last error lines; launching
 the same grid again skips the finished runs and resumes the unfinished ones. At the end, a table of the final
-metric per (env, variant), mean and 95% interval over seeds, and plot.py's figures go to benchmarks/results/<grid>/.
+metric per (env, variant), mean and 95% interval over seeds, plot.py's figures and a copy of the finished runs'
+metrics go to benchmarks/results/<grid>/ (--results-dir).
 A grid file (YAML or JSON) has the same keys as the flags: script, env_ids, variants ({flag: [values]}), seeds,
 extra, name.
 """
@@ -17,6 +18,7 @@ import itertools
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field, replace
@@ -50,6 +52,8 @@ class Grid:
     """the final metric of the table and figures (default: eval/episodic_return; eval/win_rate for macd_smac)"""
     address: str | None = None
     """an existing Ray cluster ("auto", or "ray://host:10001"); none: a local Ray on this machine"""
+    results_dir: str = "benchmarks/results"
+    """where <name>/ goes: the table, the figures and a copy of each finished run's metrics (results/ to commit)"""
     runs_root: str = "runs"
     """where runs/<grid>/ goes; on a cluster, a folder that every node and this machine share (NFS, ...)"""
     cpus_per_run: float = 2.0
@@ -173,29 +177,34 @@ def launch(g: Grid, runs: list[dict]) -> list[dict]:
 
 
 def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
-    """The table of final metrics and plot.py's figures under benchmarks/results/<name>/."""
+    """Under <results_dir>/<name>/: the table of final metrics, plot.py's figures, and the small files of every
+    finished run (args.json, command.txt, metrics.jsonl, state_error.csv; no checkpoints) in runs/."""
     metric = g.metric or ("eval/win_rate" if g.script == "macd_smac" else "eval/episodic_return")
-    out_dir = os.path.join(ROOT, "benchmarks", "results", name)
+    out_dir = os.path.join(ROOT, g.results_dir, name)
+    finished = {}  # folder -> its copy of the run directory
+    for run in runs:
+        run_dir = run_directory(run["folder"])
+        if run_dir and os.path.isfile(os.path.join(run["folder"], "DONE")):
+            copy = finished[run["folder"]] = os.path.join(out_dir, "runs", os.path.basename(run["folder"]))
+            os.makedirs(copy, exist_ok=True)
+            for f in ("args.json", "command.txt", "metrics.jsonl", "state_error.csv"):
+                if os.path.isfile(os.path.join(run_dir, f)):
+                    shutil.copy(os.path.join(run_dir, f), copy)
     os.makedirs(out_dir, exist_ok=True)
     lines = [f"# {name}", "", f"`{metric}` at the end of each run: mean and 95% t interval over seeds.", "",
              "| env | variant | seeds | final | 95% CI |", "| --- | --- | --- | --- | --- |"]
     for (env_id, variant), group in itertools.groupby(runs, key=lambda r: (r["env"], r["variant"])):
-        finals, dirs = [], []
+        finals = []
         for run in group:
-            run_dir = run_directory(run["folder"])
-            if run_dir and os.path.isfile(os.path.join(run["folder"], "DONE")):
-                _, _, values = plot.read_run(run_dir, metric)
-                if len(values):
-                    finals.append(values[-1])
-                    dirs.append(run_dir)
+            if run["folder"] in finished:
+                finals += list(plot.read_run(finished[run["folder"]], metric)[2][-1:])  # the last value, if any
         if finals:
             mean, ci = plot.mean_and_ci(np.array(finals)[:, None])
             lines.append(f"| {env_id} | {variant} | {len(finals)} | {mean[0]:.4g} | {ci[0]:.3g} |")
         else:
             lines.append(f"| {env_id} | {variant} | 0 | | |")
     for env_id in dict.fromkeys(r["env"] for r in runs):
-        dirs = [run_directory(r["folder"]) for r in runs if r["env"] == env_id and
-                os.path.isfile(os.path.join(r["folder"], "DONE"))]
+        dirs = [finished[r["folder"]] for r in runs if r["env"] == env_id and r["folder"] in finished]
         if dirs:
             figure = os.path.join(out_dir, f"{env_id.replace('/', '-')}.png")
             try:

@@ -29,6 +29,9 @@ def test_grid_on_local_ray_table_retries_and_skips(tmp_path):
         table = open(os.path.join(results, "table.md")).read()
         assert "| HalfCheetah/2x3 | credit-macd | 2 |" in table and "| HalfCheetah/2x3 | credit-rmco | 2 |" in table
         assert os.path.isfile(os.path.join(results, "HalfCheetah-2x3.png"))
+        copied = sorted(os.listdir(os.path.join(results, "runs")))  # the finished runs' metrics, no checkpoints
+        assert len(copied) == 4 and all(sorted(os.listdir(os.path.join(results, "runs", c))) == [
+            "args.json", "command.txt", "metrics.jsonl"] for c in copied)
         folders = sorted(os.listdir(tmp_path / "runs" / name))
         assert len(folders) == 4 and all(os.path.isfile(tmp_path / "runs" / name / f / "DONE") for f in folders)
         # the same grid again: every run is skipped, nothing new is written
