@@ -1,5 +1,5 @@
 # Issue 7, experiment 1 (Fig. 4): MACD-DIDE at the same reduced configuration R20k as fig4_credit.yaml.
-# Run (and rerun to resume): python benchmark.py --grid results/issue7/fig4_dide.yaml
+# Run (and rerun to resume): python benchmark.py --grid results/issue7/fig4_dide.yaml --results-dir results/issue7
 name: issue7_fig4_dide
 script: macd_mamujoco
 env_ids: [HalfCheetah/2x3]

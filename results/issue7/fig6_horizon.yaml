@@ -1,6 +1,6 @@
 # Issue 7, experiment 2 (Fig. 6): the counterfactual horizon H_c on HalfCheetah 2x3 at the reduced configuration
 # R20k of fig4_credit.yaml. H_c = 8 is fig4_credit.yaml's macd runs (same flags and seeds: the same runs).
-# Run (and rerun to resume): python benchmark.py --grid results/issue7/fig6_horizon.yaml
+# Run (and rerun to resume): python benchmark.py --grid results/issue7/fig6_horizon.yaml --results-dir results/issue7
 name: issue7_fig6_horizon
 script: macd_mamujoco
 env_ids: [HalfCheetah/2x3]
