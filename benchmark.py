@@ -64,6 +64,8 @@ class Grid:
     """runs at the same time at most"""
     retries: int = 1
     """attempts after a failed one"""
+    report_only: bool = False
+    """write the table and figures of the runs finished so far, and launch nothing"""
 
 
 def parse_variants(text: str) -> dict:
@@ -240,7 +242,7 @@ def main(g: Grid) -> int:
     name = os.path.basename(os.path.dirname(runs[0]["folder"]))
     done = [r for r in runs if os.path.isfile(os.path.join(r["folder"], "DONE"))]
     print(f"grid {name}: {len(runs)} runs, {len(done)} finished already (skipped)", flush=True)
-    failed = launch(g, [r for r in runs if r not in done]) if len(done) < len(runs) else []
+    failed = launch(g, [r for r in runs if r not in done]) if len(done) < len(runs) and not g.report_only else []
     report(g, name, runs, failed)
     return 1 if failed else 0
 

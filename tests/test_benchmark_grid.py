@@ -38,8 +38,15 @@ def test_grid_on_local_ray_table_retries_and_skips(tmp_path):
         again = grid(tmp_path, *flags)
         assert again.returncode == 0 and "4 runs, 4 finished already (skipped)" in again.stdout
         assert all(len(os.listdir(tmp_path / "runs" / name / f)) == 2 for f in folders)  # DONE + one run directory
+        assert "Ray" not in again.stderr  # nothing to launch: Ray is not even started
+        bad_flags = ["--name", name + "_bad", "--variants", "cf_horizon=2,-1", "--seeds", "1", "--retries", "1"]
+        # --report-only: the table of what has finished (nothing yet), no launch
+        report = grid(tmp_path, *bad_flags, "--report-only")
+        assert report.returncode == 0 and "Ray" not in report.stderr
+        assert not (tmp_path / "runs" / (name + "_bad")).exists()
+        assert "| HalfCheetah/2x3 | cf_horizon-2 | 0 |" in open(os.path.join(results + "_bad", "table.md")).read()
         # a run made to fail (--cf-horizon -1): retried once, then reported with its error, exit status 1
-        bad = grid(tmp_path, "--name", name + "_bad", "--variants", "cf_horizon=2,-1", "--seeds", "1", "--retries", "1")
+        bad = grid(tmp_path, *bad_flags)
         assert bad.returncode == 1
         assert "failed (exit 1), retrying: HalfCheetah/2x3 cf_horizon--1 seed 1" in bad.stdout
         bad_table = open(os.path.join(results + "_bad", "table.md")).read()
