@@ -202,7 +202,8 @@ def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
                 finals += list(plot.read_run(finished[run["folder"]], metric)[2][-1:])  # the last value, if any
         if finals:
             mean, ci = plot.mean_and_ci(np.array(finals)[:, None])
-            lines.append(f"| {env_id} | {variant} | {len(finals)} | {mean[0]:.4g} | {ci[0]:.3g} |")
+            interval = f"{ci[0]:.3g}" if len(finals) > 1 else "one seed: none"
+            lines.append(f"| {env_id} | {variant} | {len(finals)} | {mean[0]:.4g} | {interval} |")
         else:
             lines.append(f"| {env_id} | {variant} | 0 | | |")
     for env_id in dict.fromkeys(r["env"] for r in runs):

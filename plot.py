@@ -96,8 +96,8 @@ def main(p: Plot) -> None:
         mean, ci = mean_and_ci(np.stack([np.interp(grid, s, v) for s, v in runs]))
         ax.plot(grid, mean, label=f"{label}={value} ({len(runs)})")
         ax.fill_between(grid, mean - ci, mean + ci, alpha=0.25)
-        print(f"{label}={value}: {len(runs)} runs, {p.metric} at {xlabel} {int(grid[-1])}: {mean[-1]:.4g} +- "
-              f"{ci[-1]:.4g}")
+        interval = f" +- {ci[-1]:.4g}" if len(runs) > 1 else " (one run: no interval)"
+        print(f"{label}={value}: {len(runs)} runs, {p.metric} at {xlabel} {int(grid[-1])}: {mean[-1]:.4g}{interval}")
     ax.set(xlabel=xlabel, ylabel=ylabel, title=p.title or p.metric)
     ax.legend()
     fig.tight_layout()
