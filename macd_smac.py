@@ -76,6 +76,9 @@ class Args:
     # --- Algorithm 1 schedule (authors' SMAC config, MAMBA's tuned one, REFERENCE.md section 2) ---
     learning_starts: int = 500
     """env steps of uniform random actions before learning (authors' code); Dreamer-style prefill"""
+    train_every: int = 0
+    """0: learn after every episode (Algorithm 1). N > 0: learn at the first episode end after every multiple of N
+    env steps instead (a budget departure for short-episode maps on a CPU; fewer learning phases, same per phase)"""
     buffer_size: int = 250_000
     """replay capacity M_env in env steps (authors' code)"""
     model_epochs: int = 60
@@ -199,7 +202,7 @@ def check_args(args: Args) -> None:
                 "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers",
                 "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
-                    "eval_interval", "eval_episodes", "shapley_exact_max", "state_error_episodes",
+                    "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
                     "checkpoint_interval"]
     for name in positive:
         if getattr(args, name) <= 0:
@@ -1033,13 +1036,14 @@ if __name__ == "__main__":
     learner = Learner(args, env, device)
     wm, actor = learner.wm, learner.actor
     replay = Replay(min(args.buffer_size, args.total_timesteps), env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
-    counters = {"global_step": 0, "last_eval": 0, "last_checkpoint": 0, "won": []}  # won: the last battles
+    # won: the last battles
+    counters = {"global_step": 0, "last_eval": 0, "last_checkpoint": 0, "last_train": 0, "won": []}
     if checkpoint:
         try:
             learner.load_state_dict(checkpoint["learner"])
             replay.load_state_dict(checkpoint["replay"])
             set_rng_states(checkpoint["rng"], rng, [env, eval_env])
-            counters = checkpoint["counters"]
+            counters |= checkpoint["counters"]
         except (KeyError, RuntimeError, ValueError, TypeError, IndexError) as e:
             sys.exit(f"error: {args.resume}/checkpoint.pt does not fit this run: {type(e).__name__} "
                      f"{(str(e).strip().splitlines() or [''])[0][:200]}")
@@ -1148,8 +1152,11 @@ if __name__ == "__main__":
         log(global_step, {"charts/episodic_return": ep_return, "charts/episodic_length": ep_len,
                           "charts/battle_won": float(won), "charts/win_rate": win_rate, "charts/SPS": sps})
         counters["global_step"] = global_step
-        # Algorithm 1: learn after every episode (not after the last one)
-        if args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len:
+        # Algorithm 1: learn after every episode (not after the last one), or after every --train-every env steps
+        every = args.train_every
+        learn = not every or global_step // every > counters["last_train"] // every
+        if learn and args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len:
+            counters["last_train"] = global_step
             times = {}
             try:
                 with timed(times, "model"):

@@ -341,7 +341,7 @@ def run_script(tmp_path, *flags):
                            *flags], capture_output=True, text=True, cwd=ROOT, timeout=900)
 
 
-@pytest.mark.parametrize("extra", [[], ["--default-action", "noop", "--cf-horizon", "0"]])
+@pytest.mark.parametrize("extra", [[], ["--default-action", "noop", "--cf-horizon", "0", "--train-every", "100"]])
 def test_smoke_run_writes_win_rates(tmp_path, extra):
     out = run_script(tmp_path, *TINY_FLAGS, *extra)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -351,6 +351,14 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     assert episodes and all(0.0 <= r["charts/win_rate"] <= 1.0 and r["charts/battle_won"] in (0.0, 1.0) for r in episodes)
     updates = [r for r in rows if "losses/model_pred_avail" in r]
     assert updates and all(math.isfinite(r["losses/actor"]) for r in updates)
+    # learning phases: after every battle from --learning-starts 60 on, or at the first battle end after each
+    # multiple of --train-every (never after the last step)
+    every, learned, last = (100 if "--train-every" in extra else 0), [], 0
+    for step in (r["global_step"] for r in episodes if 60 <= r["global_step"] < 200):
+        if not every or step // every > last // every:
+            learned, last = learned + [step], step
+    assert [r["global_step"] for r in updates] == learned
+    assert not every or len(learned) < sum(60 <= r["global_step"] < 200 for r in episodes)
     evals = [r for r in rows if "eval/win_rate" in r]
     # at the first battle end after step 100 (the run may end inside a battle before a second one)
     assert evals and evals[0]["global_step"] >= 100 and all(0 <= r["eval/win_rate"] <= 1 for r in evals)
