@@ -211,7 +211,7 @@ def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
         if dirs:
             figure = os.path.join(out_dir, f"{env_id.replace('/', '-')}.png")
             try:
-                plot.main(plot.Plot(runs=dirs, metric=metric, group_by="exp-name", out=figure, title=env_id))
+                plot.main(plot.Plot(runs=dirs, metric=metric, group_by=["exp-name"], out=figure, title=env_id))
                 lines += ["", f"![{env_id}]({os.path.basename(figure)})"]
             except ValueError as e:
                 lines += ["", f"no figure for {env_id}: {e}"]

@@ -1,11 +1,13 @@
 """Learning curves from run directories: the mean over seeds and its 95% confidence band, grouped by a flag.
 
     python plot.py runs/* --metric eval/episodic_return --group-by credit --out credit.png
+    python plot.py runs/* --metric eval/episodic_return --group-by credit world-model --window 6000
 
-Each run directory holds args.json and metrics.jsonl as the scripts write them. Runs are grouped by the value of
---group-by in their args.json; within a group each run is interpolated linearly onto a common grid of env steps
-(where all of the group's runs have data), and the band is the 95% Student-t interval of the mean over the runs.
-Prints one line per group: runs, and the mean and interval at the last common step. With --metric state_error,
+Each run directory holds args.json and metrics.jsonl as the scripts write them. Runs are grouped by the values of
+the --group-by flags in their args.json; within a group each run is interpolated linearly onto a common grid of env
+steps (where all of the group's runs have data), and the band is the 95% Student-t interval of the mean over the
+runs. Prints one line per group: runs, and the mean and interval at the last common step (with --window W: of each
+run's mean over its own points in the last W env steps of that range). With --metric state_error,
 the curves are each run's state_error.csv (Fig. 5b: global-state error against the imagination horizon).
 """
 import json
@@ -29,14 +31,17 @@ class Plot:
     """run directories (runs/<run_name>)"""
     metric: str = "charts/episodic_return"
     """the metrics.jsonl key to draw, or state_error (each run's state_error.csv, Fig. 5b)"""
-    group_by: str | None = None
-    """the flag whose value groups the runs (e.g. credit, cf-horizon); none: one group per experiment name"""
+    group_by: list[str] = field(default_factory=list)
+    """the flags whose values group the runs (e.g. credit, or credit world-model); none: by experiment name"""
     out: str = "plot.png"
     """the PNG to write"""
     points: int = 100
     """grid points of each curve"""
     title: str | None = None
     """the figure title (default: the metric)"""
+    window: float = 0
+    """the printed summary per run: the mean of its points in the last this many env steps of the common range, a
+    steadier final score than one evaluation (0: the curve's value at the last common step)"""
 
 
 def read_run(run_dir: str, metric: str):
@@ -74,10 +79,12 @@ def main(p: Plot) -> None:
             raise ValueError(f"{run_dir} is not a readable run directory ({type(e).__name__})") from None
         if len(steps) == 0:
             raise ValueError(f"{run_dir}/metrics.jsonl has no {p.metric!r}")
-        key = p.group_by.replace("-", "_") if p.group_by else "exp_name"
-        if key not in args:
-            raise ValueError(f"--group-by {p.group_by!r} is not a flag of {run_dir}")
-        groups.setdefault(args[key], []).append((steps, values))
+        keys = [flag.replace("-", "_") for flag in p.group_by or ["exp-name"]]
+        for key in keys:
+            if key not in args:
+                raise ValueError(f"--group-by {key.replace('_', '-')!r} is not a flag of {run_dir}")
+        label = ", ".join(f"{key}={args[key]}" for key in keys)
+        groups.setdefault(label, []).append((steps, values))
     if not groups:
         raise ValueError("no run directories given")
 
@@ -87,17 +94,23 @@ def main(p: Plot) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    label = p.group_by or "exp_name"
     xlabel = "imagination horizon" if p.metric == "state_error" else "env steps"
     ylabel = "global-state MSE" if p.metric == "state_error" else p.metric
-    for value, runs in sorted(groups.items(), key=lambda kv: str(kv[0])):
+    for label, runs in sorted(groups.items()):
         lo, hi = max(s[0] for s, _ in runs), min(s[-1] for s, _ in runs)
         grid = np.linspace(lo, hi, p.points) if hi > lo else np.array([hi])
         mean, ci = mean_and_ci(np.stack([np.interp(grid, s, v) for s, v in runs]))
-        ax.plot(grid, mean, label=f"{label}={value} ({len(runs)})")
+        ax.plot(grid, mean, label=f"{label} ({len(runs)})")
         ax.fill_between(grid, mean - ci, mean + ci, alpha=0.25)
+        where = f"at {xlabel} {int(grid[-1])}"
+        if p.window:
+            where = f"mean over {xlabel} {int(hi - p.window)}-{int(hi)}"
+            inside = [v[(s >= hi - p.window) & (s <= hi)] for s, v in runs]
+            if min(map(len, inside)) == 0:
+                raise ValueError(f"--window {p.window:g}: a run of {label} has no point in {where}")
+            mean, ci = mean_and_ci(np.array([[x.mean()] for x in inside]))
         interval = f" +- {ci[-1]:.4g}" if len(runs) > 1 else " (one run: no interval)"
-        print(f"{label}={value}: {len(runs)} runs, {p.metric} at {xlabel} {int(grid[-1])}: {mean[-1]:.4g}{interval}")
+        print(f"{label}: {len(runs)} runs, {p.metric} {where}: {mean[-1]:.4g}{interval}")
     ax.set(xlabel=xlabel, ylabel=ylabel, title=p.title or p.metric)
     ax.legend()
     fig.tight_layout()

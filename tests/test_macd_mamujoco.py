@@ -632,6 +632,12 @@ def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
     # at step 10: mean of 2 and 4 = 3; t_{0.975, 1} * std(2, 4) / sqrt(2) = 12.706 * 1
     assert "credit=macd: 2 runs, charts/episodic_return at env steps 10: 3 +- 12.71" in out.stdout
     assert (tmp_path / "c.png").read_bytes()[:4] == b"\x89PNG"
+    # two grouping flags; --window 10: each run's mean over steps 0-10 (1 and 3), then mean 2 and the same interval
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
+                          "--group-by", "credit", "exp-name", "--window", "10", "--out", str(tmp_path / "w.png")],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "credit=macd, exp_name=x: 2 runs, charts/episodic_return mean over env steps 0-10: 2 +- 12.71" in out.stdout
     # Fig. 5b: each run's state_error.csv, error against the imagination horizon
     for seed, errors in ((1, [1.0, 3.0]), (2, [2.0, 5.0])):
         (tmp_path / f"run{seed}" / "state_error.csv").write_text(
