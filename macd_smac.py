@@ -880,9 +880,11 @@ def state_error(env, wm: WorldModel, actor: Actor, args: Args, rng, device):
     """Fig. 5b: in each of state_error_episodes real episodes of the current policy, from a random t0 the posterior
     over the `context` real steps t0-context..t0-1, then the prior rolled with the real actions a_{t0-1}, a_t0, ...:
     the squared error of the predicted global state (mean over its entries) k = 1..horizon steps after the last
-    posterior. Returns (episodes, horizon), NaN where an episode ended earlier."""
+    posterior. Returns the errors (episodes, horizon), NaN where an episode ended earlier, and the variance of the
+    scored true states (mean over the entries), which normalises them: a policy that runs faster visits larger
+    velocities, and its raw errors grow with them."""
     context, horizon = args.state_error_context, args.state_error_horizon
-    errors = np.full((args.state_error_episodes, horizon), np.nan)
+    errors, targets = np.full((args.state_error_episodes, horizon), np.nan), []
     for e in range(args.state_error_episodes):
         t0 = int(rng.integers(context, max(context, env.max_steps - horizon + 1) + 1))
         ep = run_episode(env, wm, actor, device, greedy=False, max_steps=t0 + horizon - 1)
@@ -897,17 +899,20 @@ def state_error(env, wm: WorldModel, actor: Actor, args: Args, rng, device):
         for k in range(min(horizon, len(ep["obs"]) - t0)):  # a_{t0+k-1} -> x_{t0+k}, k + 1 steps after x_{t0-1}
             h, z = wm.img_step(h, z, ep["prev_act"][t0 + k])
             errors[e, k] = (wm.predict_state(h, z) - ep["state"][t0 + k]).pow(2).mean().item()
-    return errors
+            targets.append(ep["state"][t0 + k, 0].cpu().numpy())
+    return errors, float(np.var(targets, 0).mean()) if targets else float("nan")
 
 
-def write_state_error(run_dir: str, errors, label: str):
+def write_state_error(run_dir: str, errors, state_var: float, label: str):
     """Fig. 5b's curve: mean and 95% confidence interval over episodes of the error at each horizon, as
-    state_error.csv and state_error.png."""
+    state_error.csv and state_error.png; nmse = mse / state_var (1 - R^2 of the scored states: 1 = no better
+    than predicting their mean)."""
     n = (~np.isnan(errors)).sum(0)
     mean, ci = np.nanmean(errors, 0), 1.96 * np.nanstd(errors, 0) / np.sqrt(np.maximum(n, 1))
     with open(os.path.join(run_dir, "state_error.csv"), "w") as f:
-        f.write("horizon,mse,ci95,episodes\n")
-        f.writelines(f"{k + 1},{mean[k]:.6g},{ci[k]:.6g},{n[k]}\n" for k in range(len(mean)))
+        f.write("horizon,mse,ci95,episodes,nmse,nmse_ci95\n")
+        f.writelines(f"{k + 1},{mean[k]:.6g},{ci[k]:.6g},{n[k]},{mean[k] / state_var:.6g},{ci[k] / state_var:.6g}\n"
+                     for k in range(len(mean)))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1070,7 +1075,7 @@ if __name__ == "__main__":
             f.write(json.dumps(result) + "\n")
         print(json.dumps(result))
         if args.state_error_episodes:
-            write_state_error(run_dir, state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
+            write_state_error(run_dir, *state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
         env.close()
         eval_env.close()
         sys.exit(0)
@@ -1186,7 +1191,7 @@ if __name__ == "__main__":
     if args.save_model and at_boundary is not saved:  # at the end, or when stopped: the last episode end
         save(at_boundary)
     if args.state_error_episodes and not stop:
-        write_state_error(run_dir, state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
+        write_state_error(run_dir, *state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
     close()
     if stop:
         sys.exit(128 + stop[0])  # 130 for SIGINT, 143 for SIGTERM

@@ -24,13 +24,16 @@ import tyro
 T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
        2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042]
 
+STATE_ERROR = {"state_error": "mse", "state_error_nmse": "nmse"}  # --metric -> its column of state_error.csv
+
 
 @dataclass
 class Plot:
     runs: Annotated[list[str], tyro.conf.Positional] = field(default_factory=list)
     """run directories (runs/<run_name>)"""
     metric: str = "charts/episodic_return"
-    """the metrics.jsonl key to draw, or state_error (each run's state_error.csv, Fig. 5b)"""
+    """the metrics.jsonl key to draw, or state_error / state_error_nmse (each run's state_error.csv, Fig. 5b: raw or
+    normalised by the variance of the scored states)"""
     group_by: list[str] = field(default_factory=list)
     """the flags whose values group the runs (e.g. credit, or credit world-model); none: by experiment name"""
     out: str = "plot.png"
@@ -48,9 +51,11 @@ def read_run(run_dir: str, metric: str):
     """The run's args and its (x, value) points: env steps and the metric, or horizons and the state error."""
     with open(os.path.join(run_dir, "args.json")) as f:
         args = json.load(f)
-    if metric == "state_error":
+    if metric in STATE_ERROR:
+        with open(os.path.join(run_dir, "state_error.csv")) as f:
+            header = f.readline().strip().split(",")
         table = np.loadtxt(os.path.join(run_dir, "state_error.csv"), delimiter=",", skiprows=1, ndmin=2)
-        return args, table[:, 0], table[:, 1]
+        return args, table[:, 0], table[:, header.index(STATE_ERROR[metric])]
     steps, values = [], []
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         for line in f:
@@ -94,8 +99,9 @@ def main(p: Plot) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    xlabel = "imagination horizon" if p.metric == "state_error" else "env steps"
-    ylabel = "global-state MSE" if p.metric == "state_error" else p.metric
+    xlabel = "imagination horizon" if p.metric in STATE_ERROR else "env steps"
+    ylabel = {"state_error": "global-state MSE", "state_error_nmse": "global-state MSE / state variance"}.get(
+        p.metric, p.metric)
     for label, runs in sorted(groups.items()):
         lo, hi = max(s[0] for s, _ in runs), min(s[-1] for s, _ in runs)
         grid = np.linspace(lo, hi, p.points) if hi > lo else np.array([hi])

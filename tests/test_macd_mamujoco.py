@@ -21,7 +21,7 @@ from envs.mamujoco import MaMuJoCo  # noqa: E402
 from macd_mamujoco import (  # noqa: E402
     Args, Learner, Replay, TwoHot, categorical_kl, coalition_actions, coma_actions, coma_alternatives,
     counterfactual_q, credit_advantage, imagine, kl_losses, lambda_return, macd_coalitions, ppo_actor_loss,
-    shapley_coalitions, symexp, symlog,
+    shapley_coalitions, symexp, symlog, write_state_error,
 )
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
@@ -451,8 +451,8 @@ def test_smoke_run_of_each_ablation(tmp_path, extra, branches):
     assert all(("losses/model_pred_obs" in r) == ("dide" in extra) != ("losses/model_pred_state" in r) for r in updates)
     if "--state-error-episodes" in extra:
         rows = (run_dir / "state_error.csv").read_text().splitlines()
-        assert rows[0] == "horizon,mse,ci95,episodes" and len(rows) == 11
-        assert all(math.isfinite(float(r.split(",")[1])) for r in rows[1:])
+        assert rows[0] == "horizon,mse,ci95,episodes,nmse,nmse_ci95" and len(rows) == 11
+        assert all(math.isfinite(float(r.split(",")[1])) and float(r.split(",")[4]) > 0 for r in rows[1:])
         assert (run_dir / "state_error.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -641,11 +641,23 @@ def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
     # Fig. 5b: each run's state_error.csv, error against the imagination horizon
     for seed, errors in ((1, [1.0, 3.0]), (2, [2.0, 5.0])):
         (tmp_path / f"run{seed}" / "state_error.csv").write_text(
-            "horizon,mse,ci95,episodes\n" + "".join(f"{k + 1},{e},0,1\n" for k, e in enumerate(errors)))
+            "horizon,mse,ci95,episodes,nmse,nmse_ci95\n" + "".join(f"{k + 1},{e},0,1,{e / 2},0\n"
+                                                                 for k, e in enumerate(errors)))
     out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
                           "--metric", "state_error", "--out", str(tmp_path / "e.png")], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "exp_name=x: 2 runs, state_error at imagination horizon 2: 4 +- 12.71" in out.stdout
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
+                          "--metric", "state_error_nmse", "--out", str(tmp_path / "n.png")], capture_output=True, text=True)
+    assert "exp_name=x: 2 runs, state_error_nmse at imagination horizon 2: 2 +- 6.353" in out.stdout
+
+
+def test_state_error_normalised_by_the_variance_of_the_scored_states(tmp_path):
+    """state_error.csv by hand: errors 1, 3 and 3, 5 over two episodes at horizons 1, 2, state variance 2."""
+    write_state_error(str(tmp_path), np.array([[1.0, 3.0], [3.0, 5.0]]), 2.0, "CIDE")
+    rows = (tmp_path / "state_error.csv").read_text().splitlines()
+    # mean 2 and 4; 95% interval 1.96 * std (1, population) / sqrt(2) = 1.38593; nmse = mean / 2
+    assert rows == ["horizon,mse,ci95,episodes,nmse,nmse_ci95", "1,2,1.38593,2,1,0.692965", "2,4,1.38593,2,2,0.692965"]
 
 
 def test_dide_maps_local_observations_onto_the_global_state():
