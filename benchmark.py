@@ -180,7 +180,7 @@ def launch(g: Grid, runs: list[dict]) -> list[dict]:
 
 def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
     """Under <results_dir>/<name>/: the table of final metrics, plot.py's figures, and the small files of every
-    finished run (args.json, command.txt, metrics.jsonl, state_error.csv; no checkpoints) in runs/."""
+    finished run (args.json, command.txt, metrics.jsonl, eval_only.jsonl, state_error.csv; no checkpoints) in runs/."""
     metric = g.metric or ("eval/win_rate" if g.script == "macd_smac" else "eval/episodic_return")
     out_dir = os.path.join(ROOT, g.results_dir, name)
     finished = {}  # folder -> its copy of the run directory
@@ -189,7 +189,7 @@ def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
         if run_dir and os.path.isfile(os.path.join(run["folder"], "DONE")):
             copy = finished[run["folder"]] = os.path.join(out_dir, "runs", os.path.basename(run["folder"]))
             os.makedirs(copy, exist_ok=True)
-            for f in ("args.json", "command.txt", "metrics.jsonl", "state_error.csv"):
+            for f in ("args.json", "command.txt", "metrics.jsonl", "eval_only.jsonl", "state_error.csv"):
                 if os.path.isfile(os.path.join(run_dir, f)):
                     shutil.copy(os.path.join(run_dir, f), copy)
     os.makedirs(out_dir, exist_ok=True)
