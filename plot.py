@@ -42,6 +42,8 @@ class Plot:
     """grid points of each curve"""
     title: str | None = None
     """the figure title (default: the metric)"""
+    at: list[float] = field(default_factory=list)
+    """also print each group's mean and interval at these x values (env steps, or horizons for state_error)"""
     window: float = 0
     """the printed summary per run: the mean of its points in the last this many env steps of the common range, a
     steadier final score than one evaluation (0: the curve's value at the last common step)"""
@@ -117,6 +119,10 @@ def main(p: Plot) -> None:
             mean, ci = mean_and_ci(np.array([[x.mean()] for x in inside]))
         interval = f" +- {ci[-1]:.4g}" if len(runs) > 1 else " (one run: no interval)"
         print(f"{label}: {len(runs)} runs, {p.metric} {where}: {mean[-1]:.4g}{interval}")
+        for x in p.at:
+            (m,), (c,) = mean_and_ci(np.stack([np.interp([x], s, v) for s, v in runs]))
+            interval = f" +- {c:.4g}" if len(runs) > 1 else ""
+            print(f"{label}: {len(runs)} runs, {p.metric} at {xlabel} {x:g}: {m:.4g}{interval}")
     ax.set(xlabel=xlabel, ylabel=ylabel, title=p.title or p.metric)
     ax.legend()
     fig.tight_layout()

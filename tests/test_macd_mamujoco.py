@@ -648,6 +648,11 @@ def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "exp_name=x: 2 runs, state_error at imagination horizon 2: 4 +- 12.71" in out.stdout
     out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
+                          "--metric", "state_error", "--at", "1.5", "--out", str(tmp_path / "e.png")],
+                         capture_output=True, text=True)
+    # at horizon 1.5 the runs interpolate to 2 and 3.5: mean 2.75, 12.706 * std(2, 3.5) / sqrt(2) = 12.706 * 0.75
+    assert "exp_name=x: 2 runs, state_error at imagination horizon 1.5: 2.75 +- 9.529" in out.stdout
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
                           "--metric", "state_error_nmse", "--out", str(tmp_path / "n.png")], capture_output=True, text=True)
     assert "exp_name=x: 2 runs, state_error_nmse at imagination horizon 2: 2 +- 6.353" in out.stdout
 
