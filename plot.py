@@ -63,6 +63,8 @@ def read_run(run_dir: str, metric: str):
         for line in f:
             row = json.loads(line)
             if metric in row:
+                while steps and steps[-1] >= row["global_step"]:  # a relaunch redid the steps after the checkpoint
+                    steps.pop(), values.pop()  # it resumed from (a run killed, not stopped): its rows replace these
                 steps.append(row["global_step"])
                 values.append(row[metric])
     return args, np.array(steps, float), np.array(values, float)

@@ -23,6 +23,7 @@ from macd_mamujoco import (  # noqa: E402
     counterfactual_q, credit_advantage, imagine, kl_losses, lambda_return, macd_coalitions, ppo_actor_loss,
     shapley_coalitions, symexp, symlog, write_state_error,
 )
+from plot import read_run  # noqa: E402
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
 TINY_FLAGS = ["--total-timesteps", "240", "--eval-interval", "120", "--eval-episodes", "1", "--max-episode-steps", "80", "--learning-starts", "80", "--model-epochs", "2",
@@ -655,6 +656,16 @@ def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
     out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
                           "--metric", "state_error_nmse", "--out", str(tmp_path / "n.png")], capture_output=True, text=True)
     assert "exp_name=x: 2 runs, state_error_nmse at imagination horizon 2: 2 +- 6.353" in out.stdout
+
+
+def test_plot_keeps_the_latest_launch_of_steps_a_resume_redid(tmp_path):
+    """A run killed after its last checkpoint redoes those steps when resumed: metrics.jsonl then holds steps 0, 10,
+    20, 10, 20 (appended, never truncated), and the curve is 0, 10', 20' (increasing, the resumed launch's values)."""
+    (tmp_path / "args.json").write_text("{}")
+    rows = [(0, 1.0), (10, 2.0), (20, 3.0), (10, 5.0), (20, 6.0)]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps({"global_step": s, "m": v}) + "\n" for s, v in rows))
+    _, steps, values = read_run(str(tmp_path), "m")
+    assert steps.tolist() == [0, 10, 20] and values.tolist() == [1.0, 5.0, 6.0]
 
 
 def test_state_error_normalised_by_the_variance_of_the_scored_states(tmp_path):
