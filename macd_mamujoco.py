@@ -846,7 +846,8 @@ def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: st
     `video`, the first episode is recorded there."""
     eps = [run_episode(env, wm, actor, device, True, video=video if e == 0 else None) for e in range(episodes)]
     returns = [ep["reward"].sum() for ep in eps]
-    return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_return_std": float(np.std(returns))}
+    return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_return_std": float(np.std(returns)),
+            "eval/episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
 
 
 @torch.inference_mode()

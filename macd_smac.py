@@ -872,7 +872,8 @@ def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: st
     with `video`, the first battle is recorded there."""
     eps = [run_episode(env, wm, actor, device, True, video=video if e == 0 else None) for e in range(episodes)]
     return {"eval/win_rate": float(np.mean([ep["won"] for ep in eps])),
-            "eval/episodic_return": float(np.mean([ep["reward"].sum() for ep in eps]))}
+            "eval/episodic_return": float(np.mean([ep["reward"].sum() for ep in eps])),
+            "eval/episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
 
 
 @torch.inference_mode()

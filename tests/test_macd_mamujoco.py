@@ -433,6 +433,7 @@ def test_smoke_run_writes_metrics(tmp_path, extra):
     evals = [r for r in rows if "eval/episodic_return" in r]
     # at the first episode end after each multiple of --eval-interval 120 (episodes end at 80, 160, 240)
     assert [r["global_step"] for r in evals] == [160, 240] and all(math.isfinite(r["eval/episodic_return"]) for r in evals)
+    assert all(r["eval/episodic_length"] == 80 for r in evals)  # --max-episode-steps 80; HalfCheetah never terminates
 
 
 @pytest.mark.parametrize("extra,branches", [

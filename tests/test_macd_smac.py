@@ -362,6 +362,7 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     evals = [r for r in rows if "eval/win_rate" in r]
     # at the first battle end after step 100 (the run may end inside a battle before a second one)
     assert evals and evals[0]["global_step"] >= 100 and all(0 <= r["eval/win_rate"] <= 1 for r in evals)
+    assert all(1 <= r["eval/episodic_length"] <= 100 for r in evals)  # a battle: one step at least, SMAX's cap 100
 
 
 @pytest.mark.parametrize("extra", [["--credit", "rmco", "--state-error-episodes", "2", "--state-error-horizon", "8"],
