@@ -63,8 +63,10 @@ def read_run(run_dir: str, metric: str):
         for line in f:
             row = json.loads(line)
             if metric in row:
-                while steps and steps[-1] >= row["global_step"]:  # a relaunch redid the steps after the checkpoint
-                    steps.pop(), values.pop()  # it resumed from (a run killed, not stopped): its rows replace these
+                # a run killed (not stopped) and resumed redoes the steps after its last checkpoint: the later
+                # launch's rows replace the earlier ones, so the steps stay increasing
+                while steps and steps[-1] >= row["global_step"]:
+                    del steps[-1], values[-1]
                 steps.append(row["global_step"])
                 values.append(row[metric])
     return args, np.array(steps, float), np.array(values, float)
