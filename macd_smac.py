@@ -70,6 +70,10 @@ class Args:
     """episodes per evaluation (32, as is usual on SMAC)"""
     win_rate_window: int = 32
     """training win rate over the last this many episodes"""
+    reward_scale: float = 1.0
+    """multiplies the team reward stored for learning (logged returns stay the environment's). A SMAX battle's
+    reward tops at 2 (damage 1, win 1), SMAC's at 20 (its reward_scale_rate), the scale the authors' settings were
+    tuned on; 10 puts SMAX on it (README, Results: experiment 3)"""
     default_action: Literal["zero", "noop"] = "zero"
     """d of Eq. 9: the zero vector (Sec. 3.2) or the one-hot of the map's stop / no-op action"""
 
@@ -200,7 +204,7 @@ def check_args(args: Args) -> None:
     positive = ["total_timesteps", "win_rate_window", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
                 "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups",
                 "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers",
-                "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite"]
+                "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite", "reward_scale"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
                     "checkpoint_interval"]
@@ -1146,8 +1150,8 @@ if __name__ == "__main__":
             obs, state, avail, reward, terminated, truncated, won = env.step(action.argmax(-1))
             ep_return, ep_len, prev_act, first = ep_return + reward, ep_len + 1, action, 0.0
             done = terminated or truncated
-            replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated), first=0.0,
-                       avail=avail)
+            replay.add(obs=obs, state=state, prev_act=action, reward=reward * args.reward_scale,
+                       cont=float(not terminated), first=0.0, avail=avail)
             progress.update(1)
         if not done:  # ended or stopped inside an episode: a resumed run redoes it from the last episode end
             break

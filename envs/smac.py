@@ -68,6 +68,7 @@ class SMAX:
         self.n_actions = env.action_space(env.agents[0]).n
         self.act_dim = self.n_actions  # actions enter the world model one-hot
         self.noop_action = env.num_movement_actions - 1  # "stop", available to every unit, dead ones included
+        self.first_attack = env.num_movement_actions  # actions: 4 moves, stop, then one attack per enemy
         self.max_steps = env.max_steps
         n_allies = env.num_allies
 
@@ -167,6 +168,7 @@ class StarCraft2:
         self.obs_dim, self.state_dim, self.max_steps = info["obs_shape"], info["state_shape"], info["episode_limit"]
         self.obs_mask, self.obs_index = np.ones((self.n_agents, self.obs_dim), np.float32), None  # no obs -> state map
         self.noop_action = 0  # SMAC's no-op, available to dead units only; alive units use stop (1)
+        self.first_attack = 6  # actions: no-op, stop, 4 moves, then one attack per enemy
 
     def _arrays(self):
         return (np.asarray(self.env.get_obs(), np.float32), np.asarray(self.env.get_state(), np.float32),

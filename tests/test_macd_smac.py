@@ -90,16 +90,21 @@ def test_smax_wrapper_shapes_and_episode_end(env_3m):
     obs, state, avail = env_3m.reset()
     assert obs.shape == (3, env_3m.obs_dim) and state.shape == (env_3m.state_dim,) and avail.shape == (3, 8)
     assert env_3m.noop_action == 4 and avail[:, 4].all()
+    assert env_3m.first_attack == 5 and avail[:, :5].all() and not avail[:, 5:].any()  # the enemy starts out of range
+    attacks_seen = []
+
     def stand_still():
         env_3m.reset()
         for t in range(1, 101):
-            *_, terminated, truncated, won = env_3m.step(np.full(3, env_3m.noop_action))
+            _, _, avail, _, terminated, truncated, won = env_3m.step(np.full(3, env_3m.noop_action))
+            attacks_seen.append(avail[:, 5:].any())
             if terminated or truncated:
                 return t, terminated, truncated, won
 
     # standing still, the allies are shot dead by the heuristic enemy: a lost battle ends the episode
     t, terminated, truncated, won = stand_still()
     assert t < env_3m.max_steps and (terminated, truncated, won) == (True, False, False)
+    assert any(attacks_seen)  # the attacking enemy came into range
     limit, env_3m.max_steps = env_3m.max_steps, 5  # a time limit before that is a truncation, not a termination
     try:
         assert stand_still() == (5, False, True, False)
@@ -341,9 +346,10 @@ def run_script(tmp_path, *flags):
                            *flags], capture_output=True, text=True, cwd=ROOT, timeout=900)
 
 
-@pytest.mark.parametrize("extra", [[], ["--default-action", "noop", "--cf-horizon", "0", "--train-every", "100"]])
+@pytest.mark.parametrize("extra", [[], ["--default-action", "noop", "--cf-horizon", "0", "--train-every", "100",
+                                        "--reward-scale", "10"]])
 def test_smoke_run_writes_win_rates(tmp_path, extra):
-    out = run_script(tmp_path, *TINY_FLAGS, *extra)
+    out = run_script(tmp_path, *TINY_FLAGS, *extra, "--save-model")
     assert out.returncode == 0, out.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -363,6 +369,28 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     # at the first battle end after step 100 (the run may end inside a battle before a second one)
     assert evals and evals[0]["global_step"] >= 100 and all(0 <= r["eval/win_rate"] <= 1 for r in evals)
     assert all(1 <= r["eval/episodic_length"] <= 100 for r in evals)  # a battle: one step at least, SMAX's cap 100
+    # the replay learns from --reward-scale x the environment's reward; the logged returns stay the environment's
+    replay = torch.load(run_dir / "checkpoint.pt", weights_only=True)["replay"]
+    starts = np.flatnonzero(replay["first"].numpy())
+    # complete battles between reset rows; the oldest is dropped, its start may have been overwritten (the buffer
+    # holds --total-timesteps rows, and every battle adds a reset row)
+    stored = [replay["reward"][a + 1:b].sum().item() for a, b in zip(starts, starts[1:])][1:]
+    scale = 10.0 if "--reward-scale" in extra else 1.0
+    logged = [scale * r["charts/episodic_return"] for r in episodes]
+    assert len(stored) >= 2 and any(stored == pytest.approx(logged[i:i + len(stored)], rel=1e-5, abs=1e-6)
+                                    for i in range(len(logged)))
+    # benchmarks/smac_diagnose.py reads the same replay: its stored-reward figures are the buffer's own
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    from smac_diagnose import diagnose
+
+    found, n = diagnose(str(run_dir)), len(replay["reward"]) // 8 * 8  # whole chunks of --seq-len 8
+    assert found["steps"] == n and found["stored_reward_std"] == pytest.approx(replay["reward"][:n].std(False).item())
+    avail = replay["avail"][:n] > 0
+    can_attack = avail[..., 5:].any(-1)
+    assert found["attack_available"] == pytest.approx(can_attack.float().mean().item())
+    uniform = (avail[..., 5:].sum(-1) / avail.sum(-1))[can_attack].mean().item()
+    assert found["attack_prob_uniform"] == pytest.approx(uniform)
+    assert 0 <= found["greedy_attacks"] <= 1 and 0 < found["attack_prob"] < 1 and -1 <= found["reward_corr"] <= 1
 
 
 @pytest.mark.parametrize("extra", [["--credit", "rmco", "--state-error-episodes", "2", "--state-error-horizon", "8"],

@@ -1,0 +1,59 @@
+"""What a saved macd_smac run has learned about reward and attacking, over its whole replay buffer.
+
+    python benchmarks/smac_diagnose.py runs/<run_name>     # a run written with --save-model
+
+The world model filters the stored battles (posterior, in chunks of --seq-len steps, as in training); on those
+model states it reports how well the reward head predicts the stored reward (which is the environment's times
+--reward-scale), and, on the agent-steps where at least one attack action was available, how likely the policy
+is to attack (sampled, and greedy) against a uniform choice among the available actions. Written for issue 7,
+experiment 3 (README, Results), where the greedy SMAX policy stopped attacking.
+"""
+import os
+import sys
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import macd_smac  # noqa: E402
+from envs.smac import make_env  # noqa: E402
+
+
+@torch.inference_mode()
+def diagnose(run_dir: str) -> dict:
+    args = macd_smac.saved_args(run_dir)
+    checkpoint = macd_smac.load_checkpoint(run_dir, args)
+    env = make_env(args.map_name, args.backend, args.seed)
+    learner = macd_smac.Learner(args, env, torch.device("cpu"))
+    learner.load_state_dict(checkpoint["learner"])
+    wm, actor, L = learner.wm, learner.actor, args.seq_len
+    data = {k: v[:len(v) // L * L] for k, v in checkpoint["replay"].items()}  # whole chunks of L steps, oldest first
+    seq = {k: v.reshape(-1, L, *v.shape[1:]).transpose(0, 1) for k, v in data.items()}  # (L, chunks, ...)
+    h, z = wm.observe(seq["obs"], seq["prev_act"], seq["first"])[:2]
+    predicted, reward = wm.reward_cont(h, z)[0].flatten().numpy(), seq["reward"].flatten().numpy()
+    avail = seq["avail"] > 0
+    x = torch.cat([h, z], -1)
+    probs = actor.log_probs(x, avail).exp()
+    attacks = slice(env.first_attack, None)
+    can_attack = avail[..., attacks].any(-1)
+    greedy = actor.greedy(x, avail).argmax(-1) >= attacks.start
+    return {"steps": len(reward), "stored_reward_std": float(reward.std()),
+            "predicted_reward_std": float(predicted.std()),
+            "reward_corr": float(np.corrcoef(reward, predicted)[0, 1]),
+            "reward_r2": float(1 - ((reward - predicted) ** 2).mean() / reward.var()),
+            "attack_available": float(can_attack.float().mean()),
+            "attack_prob": float(probs[..., attacks].sum(-1)[can_attack].mean()),
+            "attack_prob_uniform": float((avail[..., attacks].sum(-1) / avail.sum(-1))[can_attack].float().mean()),
+            "greedy_attacks": float(greedy[can_attack].float().mean())}
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit("usage: python benchmarks/smac_diagnose.py runs/<run_name>")
+    torch.set_num_threads(1)
+    try:
+        result = diagnose(sys.argv[1])
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    for key, value in result.items():
+        print(f"{key}: {value}" if isinstance(value, int) else f"{key}: {value:.4g}")
