@@ -391,6 +391,9 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     uniform = (avail[..., 5:].sum(-1) / avail.sum(-1))[can_attack].mean().item()
     assert found["attack_prob_uniform"] == pytest.approx(uniform)
     assert 0 <= found["greedy_attacks"] <= 1 and 0 < found["attack_prob"] < 1 and -1 <= found["reward_corr"] <= 1
+    batched = diagnose(str(run_dir), chunks_per_batch=3)  # 25 chunks in batches of 3 cover the same steps
+    for key in ("steps", "stored_reward_std", "attack_available", "attack_prob_uniform"):
+        assert batched[key] == pytest.approx(found[key])
 
 
 @pytest.mark.parametrize("extra", [["--credit", "rmco", "--state-error-episodes", "2", "--state-error-horizon", "8"],
