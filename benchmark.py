@@ -37,7 +37,7 @@ class Grid:
     script: str = "macd_mamujoco"
     """the script of every run: macd_mamujoco or macd_smac"""
     env_ids: list[str] = field(default_factory=lambda: ["HalfCheetah/2x3"])
-    """MaMuJoCo scenario/agent_conf, or SMAC map names"""
+    """MaMuJoCo scenario/agent_conf, or SMAC map names (SMAX; backend/map for another backend: targets/4x5)"""
     variants: str = "credit=macd"
     """flag=value,value;flag=value,...: every combination is one variant"""
     seeds: list[int] = field(default_factory=lambda: [1, 2, 3])
@@ -95,8 +95,9 @@ def env_flags(script: str, env_id: str) -> list[str]:
         return ["--scenario", scenario, "--agent-conf", conf]
     from envs.smac import check_env_args
 
-    check_env_args(env_id, "smax")
-    return ["--map-name", env_id]
+    backend, _, map_name = env_id.rpartition("/")  # "2s3z" (smax) or "backend/map", e.g. "targets/4x5"
+    check_env_args(map_name, backend or "smax")
+    return ["--map-name", map_name] + (["--backend", backend] if backend else [])
 
 
 def plan(g: Grid) -> list[dict]:

@@ -20,7 +20,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from envs.mamujoco import MaMuJoCo, check_env_args
+from envs.mamujoco import check_env_args, default_episode_steps, make_env
+from envs.targets import normalized_return
 
 
 @dataclass
@@ -57,13 +58,13 @@ class Args:
 
     # --- environment ---
     scenario: str = "HalfCheetah"
-    """MaMuJoCo scenario (paper Fig. 3/4: HalfCheetah)"""
+    """MaMuJoCo scenario (paper Fig. 3/4: HalfCheetah), or Targets, the known-answer task (envs/targets.py)"""
     agent_conf: str = "2x3"
     """MaMuJoCo agent partition (paper Fig. 4: 2-agent HalfCheetah, 2x3)"""
     agent_obsk: int = 0
     """observation depth; 0 = own joints only (Sec. 4.1: agents observe the states of their assigned joints)"""
-    max_episode_steps: int = 1000
-    """episode length limit (MuJoCo v5 default)"""
+    max_episode_steps: int | None = None
+    """episode length limit; default: MuJoCo v5's 1000, Targets 25"""
     total_timesteps: int = 100_000
     """environment steps of the whole run"""
     eval_interval: int = 10_000
@@ -150,16 +151,24 @@ class Args:
     """PPO clip epsilon of Eq. 12 (authors' code)"""
     ent_coef: float = 0.01
     """initial entropy bonus (authors' code)"""
-    ent_decay: float = 0.9995
-    """entropy bonus multiplied by this after every actor update (authors' code)"""
+    ent_decay: float = 1.0
+    """entropy bonus multiplied by this after every actor update; 1: constant, as the authors' MaMuJoCo
+    counterfactual learner (its config's 0.9995 is never applied there, REFERENCE.md section 2)"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """bf16: imagination and counterfactual rollouts (no gradients) autocast to bfloat16, 1.3x faster with AMX here;
     heads, latent and action distributions, and every update stay fp32 (README, Performance)"""
-    adv_norm: Literal["std", "return-range"] = "std"
-    """scale of the Eq. 9 advantages (paper silent): "std" as the authors' code; "return-range" as DreamerV3,
-    max(1, P95 - P5 of the Eq. 8 targets), which does not magnify near-zero advantages (README, Measurements)"""
+    adv_norm: Literal["std", "agent-std", "return-range"] = "std"
+    """what Eq. 12 sees of the advantages (paper silent): "std": (A - mean A) / (std A + adv_eps) over the batch
+    and all agents, as the authors' counterfactual learners; "agent-std": centred per agent instead, so that an
+    agent without effect keeps exactly 0; "return-range": A / max(1, P95 - P5 of the Eq. 8 targets), DreamerV3's
+    scale, not centred (README, Measurements)"""
+    adv_eps: float = 1e-4
+    """added to the std by "std" and "agent-std" (authors' code: 1e-4)"""
     critic_ema: float = 0.02
     """fraction of the slow target critic moved towards the critic after each update (authors' code)"""
+    actor_mean: Literal["free", "tanh"] = "free"
+    """free: u ~ N(mu, std), a = tanh(u) squashed into the bounds; tanh: DreamerV3's actor, u ~ N(tanh(mu), std),
+    a = u clipped to the bounds (the mean cannot drift into saturation)"""
     min_std: float = 0.1
     """lowest actor std before the tanh (DreamerV3)"""
     max_std: float = 1.0
@@ -176,6 +185,9 @@ class Args:
     """classes of each categorical latent"""
     mlp_layers: int = 2
     """hidden layers of every MLP head"""
+    gru: Literal["plain", "layernorm"] = "plain"
+    """recurrent cell f of MA-RSSM: torch's GRUCell, or DreamerV3's GRU (one linear layer for all gates, then
+    LayerNorm; the paper puts layer normalisation between layers)"""
     comm_layers: int = 3
     """Transformer layers of the communication block g (authors' code)"""
     pred_layers: int = 1
@@ -195,13 +207,15 @@ class Args:
 def check_args(args: Args) -> None:
     """Raise ValueError, one line, for input that cannot run."""
     check_env_args(args.scenario, args.agent_conf, args.agent_obsk)
+    if args.max_episode_steps is None:
+        args.max_episode_steps = default_episode_steps(args.scenario)
     positive = ["total_timesteps", "max_episode_steps", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
                 "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups",
                 "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers",
                 "coma_samples", "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
-                    "checkpoint_interval"]
+                    "checkpoint_interval", "adv_eps"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -279,6 +293,13 @@ def lambda_return(rewards, discounts, values, lam):
     return torch.stack(out[::-1])
 
 
+def imagination_weights(start_cont, cont):
+    """Weights (H, B) of the imagined states x_0..x_{H-1} in Eq. 8 and Eq. 12: the chance that the trajectory has
+    not ended by x_k, w_k = c_0 c_1 ... c_k, with c_0 the replayed start state's continuation (0 at a terminal
+    state, which no real transition leaves) and c_1..c_{H-1} = cont[:-1] predicted at x_1..x_{H-1} (DreamerV3)."""
+    return torch.cat([start_cont[None], cont[:-1]]).cumprod(0)
+
+
 def mlp(inp: int, out: int, hidden: int, layers: int, zero_out: bool = False) -> nn.Sequential:
     """Linear -> LayerNorm -> SiLU per hidden layer (Sec. 3.1, 'Network structure'), then a linear output."""
     mods, d = [], inp
@@ -297,6 +318,22 @@ def with_agent_id(x):
     n = x.shape[-2]
     eye = torch.eye(n, device=x.device, dtype=x.dtype).expand(*x.shape[:-2], n, n)
     return torch.cat([x, eye], -1)
+
+
+class LayerNormGRUCell(nn.Module):
+    """DreamerV3's GRU: gates from one linear layer over [input, h] and a LayerNorm; the update gate starts biased
+    towards keeping h (sigmoid(u - 1))."""
+
+    def __init__(self, inp: int, hidden: int):
+        super().__init__()
+        self.linear = nn.Linear(inp + hidden, 3 * hidden, bias=False)
+        self.norm = nn.LayerNorm(3 * hidden)
+
+    def forward(self, x, h):
+        reset, cand, update = self.norm(self.linear(torch.cat([x, h], -1))).chunk(3, -1)
+        cand = torch.tanh(torch.sigmoid(reset) * cand)
+        update = torch.sigmoid(update - 1)
+        return update * cand + (1 - update) * h
 
 
 class AgentTransformer(nn.Module):
@@ -330,7 +367,7 @@ class WorldModel(nn.Module):
         self.x_dim = args.deter_dim + S * C
         self.encoder = mlp(obs_dim + n_agents, H, H, args.mlp_layers)  # per-agent embedding of o_{i,t}
         self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim)
-        self.gru = nn.GRUCell(H, args.deter_dim)
+        self.gru = nn.GRUCell(H, args.deter_dim) if args.gru == "plain" else LayerNormGRUCell(H, args.deter_dim)
         self.prior_net = mlp(args.deter_dim, S * C, H, 1)
         self.post_net = mlp(args.deter_dim + H, S * C, H, 1)
         self.trunk = AgentTransformer(self.x_dim, n_agents, H, args.pred_layers, args.heads, args.ff_dim)
@@ -437,14 +474,15 @@ class WorldModel(nn.Module):
 # Actor pi_i(a_i | x_{i,t}) (decentralized execution, Sec. 3.2) and critic V(x_t; psi) (Eq. 8)
 # ---------------------------------------------------------------------------------------------------------------
 class Actor(nn.Module):
-    """Gaussian u ~ N(mu, std), squashed a = center + scale * tanh(u) into each agent's bounds; padded action
-    entries are zeroed and excluded from log-probabilities and entropy. PPO ratios use log N(u), since the tanh
-    Jacobian is the same under the old and new policy and cancels."""
+    """Gaussian u ~ N(mu, std), squashed a = center + scale * tanh(u) into each agent's bounds (or with
+    --actor-mean tanh, u ~ N(tanh(mu), std) and a = center + scale * clip(u, -1, 1)); padded action entries are zeroed
+    and excluded from log-probabilities and entropy. PPO ratios use log N(u), since the squashing is the same under
+    the old and new policy and cancels."""
 
     def __init__(self, args: Args, x_dim: int, n_agents: int, act_low, act_high, act_mask):
         super().__init__()
         self.net = mlp(x_dim + n_agents, 2 * act_low.shape[-1], args.hidden_dim, args.mlp_layers)
-        self.min_std, self.max_std = args.min_std, args.max_std
+        self.min_std, self.max_std, self.bounded = args.min_std, args.max_std, args.actor_mean == "tanh"
         self.register_buffer("center", torch.as_tensor((act_high + act_low) / 2))
         self.register_buffer("scale", torch.as_tensor((act_high - act_low) / 2))
         self.register_buffer("mask", torch.as_tensor(act_mask))
@@ -452,10 +490,11 @@ class Actor(nn.Module):
     def dist(self, x):
         mean, raw_std = self.net(with_agent_id(x)).float().chunk(2, -1)
         std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(raw_std + 2.0)
+        mean = torch.tanh(mean) if self.bounded else mean
         return torch.distributions.Normal(mean, std, validate_args=False)  # NaN reaches the losses, which skip it
 
     def squash(self, u):
-        return (self.center + self.scale * torch.tanh(u)) * self.mask
+        return (self.center + self.scale * (u.clamp(-1, 1) if self.bounded else torch.tanh(u))) * self.mask
 
     def sample(self, x, noise=None):
         """Returns env-space action a (..., N, A), pre-squash u and log pi_i(u) (..., N)."""
@@ -604,6 +643,15 @@ def ppo_actor_loss(logp_new, logp_old, adv, clip_coef: float, weight=1.0):
     return -(weight * surrogate.sum(-1)).mean(), ratio
 
 
+def normalize_advantages(adv, targets, mode: str, eps: float):
+    """The advantages (B, N) as Eq. 12 sees them, and the scale they were divided by (see Args.adv_norm)."""
+    if mode == "return-range":
+        scale = max(1.0, (torch.quantile(targets, 0.95) - torch.quantile(targets, 0.05)).item())
+        return adv / scale, scale
+    scale = adv.std().item() + eps
+    return (adv - (adv.mean(0) if mode == "agent-std" else adv.mean())) / scale, scale
+
+
 def critic_loss(critic: Critic, h, z, target):
     """Eq. 8: -E_t[ln V(G_t | x_t; psi)] with the twohot symlog head."""
     return critic.twohot.loss(critic.logits(h, z), target)
@@ -724,8 +772,7 @@ class Learner:
             traj = imagine(self.wm, self.actor, h0.flatten(0, 1), z0.flatten(0, 1), args.imag_horizon)
             values = self.slow_critic.value(traj["h"][1:], traj["z"][1:])
             traj["target"] = lambda_return(traj["reward"], args.gamma * traj["cont"], values, args.gae_lambda)
-            # states after a predicted termination carry no weight (DreamerV3)
-            traj["weight"] = torch.cat([torch.ones_like(traj["cont"][:1]), traj["cont"][:-1]]).cumprod(0)
+            traj["weight"] = imagination_weights(batch["cont"].flatten(0, 1), traj["cont"])
         H = args.imag_horizon  # x_H only bootstraps; (H, B, ...) -> (H*B, ...), cloned out of inference mode
         out = {k: traj[k][:H].flatten(0, 1) for k in ("h", "z", "a", "u", "logp", "target", "weight")}
         return {k: (v.float() if v.is_floating_point() else v).clone() for k, v in out.items()}  # fp32 for the updates
@@ -774,15 +821,6 @@ class Learner:
         return {"losses/actor": pg_loss.item(), "losses/critic": v_loss.item(), "losses/entropy": ent.item(),
                 "losses/clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item()}
 
-    def advantage_scale(self, adv, targets) -> float:
-        """What the Eq. 9 advantages are divided by before Eq. 12 (the paper is silent). Both are pure scales, so an
-        agent without effect keeps exactly zero. "std": their std, as the authors' code (like MAMBA) standardises
-        them and tunes its entropy bonus to that. "return-range": max(1, P95 - P5) of the Eq. 8 targets of the batch
-        (DreamerV3 keeps an EMA of these percentiles), which leaves near-zero advantages near zero."""
-        if self.args.adv_norm == "std":
-            return adv.std().item() + 1e-8
-        return max(1.0, (torch.quantile(targets, 0.95) - torch.quantile(targets, 0.05)).item())
-
     def train_policy(self, replay: Replay, rng, times: dict):
         """Algorithm 1 lines 12-21."""
         logs, rollouts = [], 0
@@ -793,12 +831,11 @@ class Learner:
                 with timed(times, "counterfactual"):
                     adv, n = self.advantages(d)
                 rollouts += n
-                scale = self.advantage_scale(adv, d["target"])
                 logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
                             | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
-                            | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item(),
-                               "charts/adv_scale": scale})
-                adv = adv / scale
+                            | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item()})
+                adv, scale = normalize_advantages(adv, d["target"], self.args.adv_norm, self.args.adv_eps)
+                logs[-1]["charts/adv_scale"] = scale
                 with timed(times, "ppo"):
                     for mb in torch.randperm(len(adv), device=self.device).split(self.args.ppo_minibatch_size):
                         logs.append(self.ppo_update(d, adv, mb))
@@ -823,7 +860,8 @@ def policy_step(wm: WorldModel, actor: Actor, h, z, obs, prev_act, first: float,
 def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_steps: int | None = None,
                 video: str | None = None):
     """One episode of the joint policy (its first max_steps steps at most), as arrays in the replay's layout:
-    step t holds o_t, s_t, a_{t-1}, r_t, first_t; with `video` (a path without extension), also recorded there."""
+    step t holds o_t, s_t, a_{t-1}, r_t, first_t; and the episode's known random and optimal returns (None where
+    the task has none). With `video` (a path without extension), also recorded there."""
     if video:
         env.start_recording()
     obs, state = env.reset()
@@ -838,16 +876,20 @@ def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_ste
             ep[k].append(v)
     if video:
         env.save_recording(video)
-    return {k: np.asarray(v, np.float32) for k, v in ep.items()}
+    return {k: np.asarray(v, np.float32) for k, v in ep.items()} | {"reference": env.reference_returns()}
 
 
 def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: str | None = None):
-    """Mean team return of the greedy joint policy over `episodes` episodes of a separate environment; with
-    `video`, the first episode is recorded there."""
+    """Mean team return of the greedy joint policy over `episodes` episodes of a separate environment, and where
+    the task knows its answers, the normalised return (0 = random actions, 1 = optimum); with `video`, the first
+    episode is recorded there."""
     eps = [run_episode(env, wm, actor, device, True, video=video if e == 0 else None) for e in range(episodes)]
     returns = [ep["reward"].sum() for ep in eps]
-    return {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_return_std": float(np.std(returns)),
-            "eval/episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
+    out = {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_return_std": float(np.std(returns)),
+           "eval/episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
+    if eps[0]["reference"] is not None:
+        out["eval/normalized_return"] = normalized_return(returns, [ep["reference"] for ep in eps])
+    return out
 
 
 @torch.inference_mode()
@@ -920,7 +962,7 @@ def mean_logs(logs):
 # Checkpoints: plain data only (tensors, numbers, strings), read with torch.load(weights_only=True), written atomically
 # ---------------------------------------------------------------------------------------------------------------
 MUST_MATCH = ["scenario", "agent_conf", "agent_obsk", "world_model", "hidden_dim", "deter_dim", "stoch_groups",
-              "stoch_classes", "mlp_layers", "comm_layers", "pred_layers", "critic_layers", "heads", "ff_dim",
+              "stoch_classes", "gru", "mlp_layers", "comm_layers", "pred_layers", "critic_layers", "heads", "ff_dim",
               "twohot_bins"]
 
 
@@ -1000,8 +1042,8 @@ if __name__ == "__main__":
         checkpoint = load_checkpoint(args.resume, args) if args.resume else None
         if args.capture_video:
             os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (REFERENCE.md)
-        env = MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
-        eval_env = MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps,
+        env = make_env(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
+        eval_env = make_env(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps,
                             render_mode="rgb_array" if args.capture_video else None)
         if args.world_model == "dide" and args.state_error_episodes and env.obs_index is None:
             raise ValueError(f"--state-error-episodes with --world-model dide needs a map from local observations to "

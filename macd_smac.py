@@ -21,6 +21,7 @@ import torch.nn.functional as F
 import tyro
 
 from envs.smac import check_env_args, make_env
+from envs.targets import normalized_return
 
 
 @dataclass
@@ -58,8 +59,9 @@ class Args:
     # --- environment ---
     map_name: str = "2s3z"
     """SMAC map (Table 1: 2s3z, 3s_vs_4z, MMM, 3s5z, 3s_vs_5z, 5m_vs_6m; MMM needs --backend sc2)"""
-    backend: Literal["smax", "sc2"] = "smax"
-    """smax: JaxMARL's SMAX with its heuristic enemy; sc2: StarCraft II through oxwhirl's SMAC, difficulty 7"""
+    backend: Literal["smax", "sc2", "targets"] = "smax"
+    """smax: JaxMARL's SMAX with its heuristic enemy; sc2: StarCraft II through oxwhirl's SMAC, difficulty 7;
+    targets: the known-answer task of envs/targets.py (--map-name NxA or NxA+L)"""
     total_timesteps: int | None = None
     """environment steps of the whole run; default: the map's budget in Table 1, else 200000"""
     eval_interval: int = 10_000
@@ -70,10 +72,11 @@ class Args:
     """episodes per evaluation (32, as is usual on SMAC)"""
     win_rate_window: int = 32
     """training win rate over the last this many episodes"""
-    reward_scale: float = 1.0
-    """multiplies the team reward stored for learning (logged returns stay the environment's). A SMAX battle's
-    reward tops at 2 (damage 1, win 1), SMAC's at 20 (its reward_scale_rate), the scale the authors' settings were
-    tuned on; 10 puts SMAX on it (README, Results: experiment 3)"""
+    reward_scale: float | None = None
+    """multiplies the team reward stored for learning (logged returns stay the environment's); default 10 on smax,
+    1 on sc2 and targets. A SMAX battle's reward tops at 2 (damage 1, win 1), SMAC's at 20 (its reward_scale_rate),
+    the scale the authors' settings were tuned on; at x10 the reward head explained 37-52 % of SMAX 2s3z's reward
+    variance against 2-23 % at x1, and one seed of three won (README, Results: experiment 3)"""
     default_action: Literal["zero", "noop"] = "zero"
     """d of Eq. 9: the zero vector (Sec. 3.2) or the one-hot of the map's stop / no-op action"""
 
@@ -155,13 +158,17 @@ class Args:
     ent_coef: float = 0.001
     """initial entropy bonus (authors' code)"""
     ent_decay: float = 0.99998
-    """entropy bonus multiplied by this after every actor update (authors' code)"""
+    """entropy bonus multiplied by this after every actor update (the authors' SMAC learner applies it)"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """bf16: imagination and counterfactual rollouts (no gradients) autocast to bfloat16, 1.3x faster with AMX here;
     heads, latent and action distributions, and every update stay fp32 (README, Performance)"""
-    adv_norm: Literal["std", "return-range"] = "std"
-    """scale of the Eq. 9 advantages (paper silent): "std" as the authors' code; "return-range" as DreamerV3,
-    max(1, P95 - P5 of the Eq. 8 targets), which does not magnify near-zero advantages (README, Measurements)"""
+    adv_norm: Literal["std", "agent-std", "return-range"] = "std"
+    """what Eq. 12 sees of the advantages (paper silent): "std": (A - mean A) / (std A + adv_eps) over the batch
+    and all agents, as the authors' counterfactual learners; "agent-std": centred per agent instead, so that an
+    agent without effect keeps exactly 0; "return-range": A / max(1, P95 - P5 of the Eq. 8 targets), DreamerV3's
+    scale, not centred (README, Measurements)"""
+    adv_eps: float = 1e-4
+    """added to the std by "std" and "agent-std" (authors' code: 1e-4)"""
     critic_ema: float = 0.02
     """fraction of the slow target critic moved towards the critic after each update (authors' code)"""
 
@@ -176,6 +183,9 @@ class Args:
     """classes of each categorical latent"""
     mlp_layers: int = 2
     """hidden layers of every MLP head"""
+    gru: Literal["plain", "layernorm"] = "plain"
+    """recurrent cell f of MA-RSSM: torch's GRUCell, or DreamerV3's GRU (one linear layer for all gates, then
+    LayerNorm; the paper puts layer normalisation between layers)"""
     comm_layers: int = 3
     """Transformer layers of the communication block g (authors' code)"""
     pred_layers: int = 1
@@ -201,13 +211,15 @@ def check_args(args: Args) -> None:
     check_env_args(args.map_name, args.backend)
     if args.total_timesteps is None:
         args.total_timesteps = TABLE1_STEPS.get(args.map_name, 200_000)
+    if args.reward_scale is None:
+        args.reward_scale = 10.0 if args.backend == "smax" else 1.0
     positive = ["total_timesteps", "win_rate_window", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
                 "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups",
                 "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers",
                 "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite", "reward_scale"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
-                    "checkpoint_interval"]
+                    "checkpoint_interval", "adv_eps"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -224,9 +236,11 @@ def check_args(args: Args) -> None:
         raise ValueError("--cuda given but torch sees no CUDA device; drop --cuda to train on the CPU")
     if args.eval_only and not args.resume:
         raise ValueError("--eval-only evaluates a saved run: give it --resume runs/<run_name>")
-    if args.capture_video and args.backend == "sc2":
-        raise ValueError("--capture-video draws SMAX battles; for StarCraft II use its own replays "
+    if args.capture_video and args.backend != "smax":
+        raise ValueError("--capture-video draws SMAX battles only; for StarCraft II use its own replays "
                          "(StarCraft2Env.save_replay)")
+    if args.default_action == "noop" and args.backend == "targets":
+        raise ValueError("--default-action noop: the targets backend has no no-op action; use zero")
     if args.world_model == "dide" and args.state_error_episodes:
         raise ValueError("--state-error-episodes with --world-model dide needs a map from local observations to the "
                          "global state, which SMAC maps lack; use it with cide")
@@ -291,6 +305,13 @@ def lambda_return(rewards, discounts, values, lam):
     return torch.stack(out[::-1])
 
 
+def imagination_weights(start_cont, cont):
+    """Weights (H, B) of the imagined states x_0..x_{H-1} in Eq. 8 and Eq. 12: the chance that the trajectory has
+    not ended by x_k, w_k = c_0 c_1 ... c_k, with c_0 the replayed start state's continuation (0 at a terminal
+    state, which no real transition leaves) and c_1..c_{H-1} = cont[:-1] predicted at x_1..x_{H-1} (DreamerV3)."""
+    return torch.cat([start_cont[None], cont[:-1]]).cumprod(0)
+
+
 def mlp(inp: int, out: int, hidden: int, layers: int, zero_out: bool = False) -> nn.Sequential:
     """Linear -> LayerNorm -> SiLU per hidden layer (Sec. 3.1, 'Network structure'), then a linear output."""
     mods, d = [], inp
@@ -309,6 +330,22 @@ def with_agent_id(x):
     n = x.shape[-2]
     eye = torch.eye(n, device=x.device, dtype=x.dtype).expand(*x.shape[:-2], n, n)
     return torch.cat([x, eye], -1)
+
+
+class LayerNormGRUCell(nn.Module):
+    """DreamerV3's GRU: gates from one linear layer over [input, h] and a LayerNorm; the update gate starts biased
+    towards keeping h (sigmoid(u - 1))."""
+
+    def __init__(self, inp: int, hidden: int):
+        super().__init__()
+        self.linear = nn.Linear(inp + hidden, 3 * hidden, bias=False)
+        self.norm = nn.LayerNorm(3 * hidden)
+
+    def forward(self, x, h):
+        reset, cand, update = self.norm(self.linear(torch.cat([x, h], -1))).chunk(3, -1)
+        cand = torch.tanh(torch.sigmoid(reset) * cand)
+        update = torch.sigmoid(update - 1)
+        return update * cand + (1 - update) * h
 
 
 class AgentTransformer(nn.Module):
@@ -342,7 +379,7 @@ class WorldModel(nn.Module):
         self.x_dim = args.deter_dim + S * C
         self.encoder = mlp(obs_dim + n_agents, H, H, args.mlp_layers)  # per-agent embedding of o_{i,t}
         self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim)
-        self.gru = nn.GRUCell(H, args.deter_dim)
+        self.gru = nn.GRUCell(H, args.deter_dim) if args.gru == "plain" else LayerNormGRUCell(H, args.deter_dim)
         self.prior_net = mlp(args.deter_dim, S * C, H, 1)
         self.post_net = mlp(args.deter_dim + H, S * C, H, 1)
         self.trunk = AgentTransformer(self.x_dim, n_agents, H, args.pred_layers, args.heads, args.ff_dim)
@@ -417,11 +454,14 @@ class WorldModel(nn.Module):
         f = self.features(h, z)
         return self.twohot.decode(self.reward_head(f)), torch.sigmoid(self.cont_head(f).float()).squeeze(-1)
 
-    def avail(self, h, z):
-        """Predicted available actions (..., N, A): probability > 0.5, and the likeliest one always, so that an
-        imagined agent can always act."""
-        logits = self.avail_head(with_agent_id(torch.cat([h, z], -1)))
-        return (logits > 0) | F.one_hot(logits.argmax(-1), logits.shape[-1]).bool()
+    def avail(self, h, z, uniform=None):
+        """Imagined available actions (..., N, A): each action a Bernoulli sample of the predicted probability, as
+        MAMBA (REFERENCE.md section 2; a 0.5 threshold blocked nearly every attack of SMAX 2s3z, README Measurements),
+        and the likeliest one always, so that an imagined agent can always act. `uniform` (same shape) lets
+        counterfactual branches share their samples."""
+        logits = self.avail_head(with_agent_id(torch.cat([h, z], -1))).float()
+        uniform = torch.rand_like(logits) if uniform is None else uniform
+        return (uniform < torch.sigmoid(logits)) | F.one_hot(logits.argmax(-1), logits.shape[-1]).bool()
 
     def predict_state(self, h, z):
         """The global state s_t predicted from x_t (Fig. 5b): CIDE's state predictor, or DIDE's predicted local
@@ -516,13 +556,14 @@ class Critic(nn.Module):
 #   Eq. 9 from each x_t, branch 0 first action a_t, branch i+1 first action {d, a_-i,t}:
 #   x_t --first--> x'_{t+1} --pi--> ... x'_{t+Hc};  Q = sum_k gamma^k c' r'_{t+k+1} + gamma^Hc c' V(x'_{t+Hc})
 @torch.inference_mode()
-def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int):
-    """Roll the current joint policy H steps from start states h, z (B, N, .), each action masked by the predicted
-    available actions. Returns (H+1, B, N, .) states, (H, B, N, .) actions, their masks and log-probs, and (H, B)
-    predicted rewards r_{t+1} and continuations."""
+def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int, avail):
+    """Roll the current joint policy H steps from start states h, z (B, N, .), each action masked by the available
+    actions: the real ones `avail` (B, N, A) at the replayed start states, then the imagined ones (WorldModel.avail).
+    Returns (H+1, B, N, .) states, (H, B, N, .) actions, their masks and log-probs, and (H, B) predicted rewards
+    r_{t+1} and continuations."""
     hs, zs, acts, us, logps, rewards, conts, avails = [h], [z], [], [], [], [], [], []
-    for _ in range(horizon):
-        avail = wm.avail(h, z)
+    for k in range(horizon):
+        avail = avail if k == 0 else wm.avail(h, z)
         a, u, logp = actor.sample(torch.cat([h, z], -1), avail)
         h, z = wm.img_step(h, z, a)
         r, c = wm.reward_cont(h, z)
@@ -550,8 +591,8 @@ def counterfactual_q(wm: WorldModel, actor: Actor, critic: Critic, h, z, first, 
             r, c = wm.reward_cont(h, z)
             q, disc = q + disc * r, disc * gamma * c
         if k + 1 < cf_horizon:
-            noise = fold(torch.rand(B, N, A, device=first.device))
-            act = actor.sample(torch.cat([h, z], -1), wm.avail(h, z), noise)[0]
+            noise, avail_noise = (fold(torch.rand(B, N, A, device=first.device)) for _ in range(2))
+            act = actor.sample(torch.cat([h, z], -1), wm.avail(h, z, avail_noise), noise)[0]
     return (q + disc * critic.value(h, z)).view(B, K)
 
 
@@ -627,6 +668,15 @@ def ppo_actor_loss(logp_new, logp_old, adv, clip_coef: float, weight=1.0):
     ratio = (logp_new - logp_old).exp()
     surrogate = torch.min(ratio * adv, ratio.clamp(1 - clip_coef, 1 + clip_coef) * adv)
     return -(weight * surrogate.sum(-1)).mean(), ratio
+
+
+def normalize_advantages(adv, targets, mode: str, eps: float):
+    """The advantages (B, N) as Eq. 12 sees them, and the scale they were divided by (see Args.adv_norm)."""
+    if mode == "return-range":
+        scale = max(1.0, (torch.quantile(targets, 0.95) - torch.quantile(targets, 0.05)).item())
+        return adv / scale, scale
+    scale = adv.std().item() + eps
+    return (adv - (adv.mean(0) if mode == "agent-std" else adv.mean())) / scale, scale
 
 
 def critic_loss(critic: Critic, h, z, target):
@@ -748,11 +798,11 @@ class Learner:
         with torch.inference_mode(), self.rollout_precision():
             batch = replay.sample(rng, args.imag_batch_size, args.seq_len, self.device)
             h0, z0 = self.wm.observe(batch["obs"], batch["prev_act"], batch["first"])[:2]
-            traj = imagine(self.wm, self.actor, h0.flatten(0, 1), z0.flatten(0, 1), args.imag_horizon)
+            traj = imagine(self.wm, self.actor, h0.flatten(0, 1), z0.flatten(0, 1), args.imag_horizon,
+                           batch["avail"].flatten(0, 1) > 0)
             values = self.slow_critic.value(traj["h"][1:], traj["z"][1:])
             traj["target"] = lambda_return(traj["reward"], args.gamma * traj["cont"], values, args.gae_lambda)
-            # states after a predicted termination carry no weight (DreamerV3)
-            traj["weight"] = torch.cat([torch.ones_like(traj["cont"][:1]), traj["cont"][:-1]]).cumprod(0)
+            traj["weight"] = imagination_weights(batch["cont"].flatten(0, 1), traj["cont"])
         H = args.imag_horizon  # x_H only bootstraps; (H, B, ...) -> (H*B, ...), cloned out of inference mode
         out = {k: traj[k][:H].flatten(0, 1) for k in ("h", "z", "a", "u", "logp", "target", "weight", "avail")}
         return {k: (v.float() if v.is_floating_point() else v).clone() for k, v in out.items()}  # fp32 for the updates
@@ -802,15 +852,6 @@ class Learner:
         return {"losses/actor": pg_loss.item(), "losses/critic": v_loss.item(), "losses/entropy": ent.item(),
                 "losses/clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item()}
 
-    def advantage_scale(self, adv, targets) -> float:
-        """What the Eq. 9 advantages are divided by before Eq. 12 (the paper is silent). Both are pure scales, so an
-        agent without effect keeps exactly zero. "std": their std, as the authors' code (like MAMBA) standardises
-        them and tunes its entropy bonus to that. "return-range": max(1, P95 - P5) of the Eq. 8 targets of the batch
-        (DreamerV3 keeps an EMA of these percentiles), which leaves near-zero advantages near zero."""
-        if self.args.adv_norm == "std":
-            return adv.std().item() + 1e-8
-        return max(1.0, (torch.quantile(targets, 0.95) - torch.quantile(targets, 0.05)).item())
-
     def train_policy(self, replay: Replay, rng, times: dict):
         """Algorithm 1 lines 12-21."""
         logs, rollouts = [], 0
@@ -821,12 +862,11 @@ class Learner:
                 with timed(times, "counterfactual"):
                     adv, n = self.advantages(d)
                 rollouts += n
-                scale = self.advantage_scale(adv, d["target"])
                 logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
                             | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
-                            | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item(),
-                               "charts/adv_scale": scale})
-                adv = adv / scale
+                            | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item()})
+                adv, scale = normalize_advantages(adv, d["target"], self.args.adv_norm, self.args.adv_eps)
+                logs[-1]["charts/adv_scale"] = scale
                 with timed(times, "ppo"):
                     for mb in torch.randperm(len(adv), device=self.device).split(self.args.ppo_minibatch_size):
                         logs.append(self.ppo_update(d, adv, mb))
@@ -868,16 +908,26 @@ def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_ste
             ep[k].append(v)
     if video:
         env.save_recording(video)
-    return {k: np.asarray(v, np.float32) for k, v in ep.items()} | {"won": float(won)}
+    return {k: np.asarray(v, np.float32) for k, v in ep.items()} | {"won": float(won),
+                                                                    "reference": env.reference_returns()}
 
 
 def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: str | None = None):
-    """Win rate and mean team return of the greedy joint policy over `episodes` battles of a separate environment;
-    with `video`, the first battle is recorded there."""
-    eps = [run_episode(env, wm, actor, device, True, video=video if e == 0 else None) for e in range(episodes)]
-    return {"eval/win_rate": float(np.mean([ep["won"] for ep in eps])),
-            "eval/episodic_return": float(np.mean([ep["reward"].sum() for ep in eps])),
-            "eval/episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
+    """`episodes` battles of a separate environment with sampled actions (eval/...: Table 1's measure, since the
+    authors' controller samples its actions in every battle, REFERENCE.md section 2), then as many with greedy ones
+    (eval/greedy_...): win rate, team return, length, and where the task knows its answers, the normalised return
+    (0 = random actions, 1 = optimum). With `video`, the first sampled battle is recorded there."""
+    out = {}
+    for prefix, greedy in (("eval/", False), ("eval/greedy_", True)):
+        eps = [run_episode(env, wm, actor, device, greedy, video=None if greedy or e else video)
+               for e in range(episodes)]
+        returns = [ep["reward"].sum() for ep in eps]
+        out |= {f"{prefix}win_rate": float(np.mean([ep["won"] for ep in eps])),
+                f"{prefix}episodic_return": float(np.mean(returns)),
+                f"{prefix}episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
+        if eps[0]["reference"] is not None:
+            out[f"{prefix}normalized_return"] = normalized_return(returns, [ep["reference"] for ep in eps])
+    return out
 
 
 @torch.inference_mode()
@@ -950,7 +1000,7 @@ def mean_logs(logs):
 # Checkpoints: plain data only (tensors, numbers, strings), read with torch.load(weights_only=True), written atomically
 # ---------------------------------------------------------------------------------------------------------------
 MUST_MATCH = ["map_name", "backend", "world_model", "hidden_dim", "deter_dim", "stoch_groups",
-              "stoch_classes", "mlp_layers", "comm_layers", "pred_layers", "critic_layers", "heads", "ff_dim",
+              "stoch_classes", "gru", "mlp_layers", "comm_layers", "pred_layers", "critic_layers", "heads", "ff_dim",
               "twohot_bins"]
 
 

@@ -89,7 +89,7 @@ def measure(bench: Bench, case: str) -> dict:
     else:
         scenario, conf = env_name.split("/")
         defaults = replace(defaults, scenario=scenario, agent_conf=conf)
-        env = macd.MaMuJoCo(scenario, conf, defaults.agent_obsk, defaults.max_episode_steps)
+        env = macd.make_env(scenario, conf, defaults.agent_obsk, defaults.max_episode_steps)
     args = replace(defaults, credit=credit, cf_horizon=int(hc), precision=bench.precision,
                    imag_batch_size=bench.imag_batch_size, imag_epochs=1, ppo_epochs=1, model_epochs=bench.model_updates)
     rng = np.random.default_rng(0)
@@ -151,7 +151,7 @@ def compare_precision():
     import macd_mamujoco as macd
     from time_iteration import fill_replay
 
-    env = macd.MaMuJoCo("HalfCheetah", "2x3", 0, 1000)
+    env = macd.make_env("HalfCheetah", "2x3", 0, 1000)
     args = macd.Args(imag_batch_size=1, model_epochs=30)
     rng = np.random.default_rng(0)
     replay, _ = fill_replay(macd, args, env, rng)

@@ -49,7 +49,7 @@ for case in bench.cases:
     args = replace(defaults, scenario=scenario, agent_conf=conf, imag_batch_size=bench.imag_batch_size, imag_epochs=1,
                    ppo_epochs=1, model_epochs=bench.model_epochs)
     macd.check_args(args)
-    env = macd.MaMuJoCo(scenario, conf, args.agent_obsk, args.max_episode_steps)
+    env = macd.make_env(scenario, conf, args.agent_obsk, args.max_episode_steps)
     rng = np.random.default_rng(args.seed)
     replay, _ = fill_replay(macd, args, env, rng)
     torch.manual_seed(args.seed)

@@ -63,7 +63,7 @@ if __name__ == "__main__":
     if sys.argv[1] == "macd_smac":
         env = macd.make_env(args.map_name, args.backend, args.seed)
     else:
-        env = macd.MaMuJoCo(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
+        env = macd.make_env(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
     replay, collect_sps = fill_replay(macd, args, env, rng)
     learner = macd.Learner(args, env, torch.device("cuda" if args.cuda else "cpu"))
     times = {}

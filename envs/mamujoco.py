@@ -12,6 +12,8 @@ import warnings
 
 import numpy as np
 
+from envs.targets import EPISODE_STEPS, Targets, parse_conf
+
 # Valid agent confs per scenario (gymnasium_robotics/envs/multiagent_mujoco/obsk.py, version 1.4.2).
 AGENT_CONFS = {
     "HalfCheetah": ["2x3", "6x1"],
@@ -25,6 +27,7 @@ AGENT_CONFS = {
     "Walker2d": ["2x3"],
     "ManySegmentSwimmer": ["NxK, e.g. 10x2"],
     "ManySegmentAnt": ["NxK, e.g. 2x3"],
+    "Targets": ["NxA or NxA+L, e.g. 4x2+2 (envs/targets.py)"],
 }
 
 
@@ -33,13 +36,30 @@ def check_env_args(scenario: str, agent_conf: str, agent_obsk: int) -> None:
     if scenario == "CoupledHalfCheetah":  # obsk.py indexes data.ten_J as a dense matrix, which mujoco 3 does not give
         raise ValueError("CoupledHalfCheetah fails inside gymnasium-robotics 1.4.2 (IndexError in its tendon "
                          "observation); choose another scenario")
-    if scenario not in AGENT_CONFS:
+    if scenario == "Targets":
+        parse_conf(agent_conf, "--agent-conf")
+    elif scenario not in AGENT_CONFS:
         raise ValueError(f"unknown --scenario {scenario!r}; choose from {', '.join(AGENT_CONFS)}")
-    ok = re.fullmatch(r"\d+x\d+", agent_conf) if scenario.startswith("ManySegment") else agent_conf in AGENT_CONFS[scenario]
-    if not ok:
+    elif not (re.fullmatch(r"\d+x\d+", agent_conf) if scenario.startswith("ManySegment")
+              else agent_conf in AGENT_CONFS[scenario]):
         raise ValueError(f"--agent-conf {agent_conf!r} is not one of {scenario}'s: {', '.join(AGENT_CONFS[scenario])}")
     if agent_obsk < 0:
         raise ValueError(f"--agent-obsk must be >= 0, got {agent_obsk}")
+
+
+def default_episode_steps(scenario: str) -> int:
+    """MuJoCo v5's default episode length, or the Targets task's."""
+    return EPISODE_STEPS if scenario == "Targets" else 1000
+
+
+def make_env(scenario: str, agent_conf: str, agent_obsk: int = 0, max_episode_steps: int | None = None,
+             render_mode: str | None = None):
+    """MaMuJoCo, or the known-answer Targets task (envs/targets.py)."""
+    check_env_args(scenario, agent_conf, agent_obsk)
+    steps = max_episode_steps or default_episode_steps(scenario)
+    if scenario == "Targets":
+        return Targets(agent_conf, steps, render_mode)
+    return MaMuJoCo(scenario, agent_conf, agent_obsk, steps, render_mode)
 
 
 class MaMuJoCo:
@@ -102,6 +122,10 @@ class MaMuJoCo:
         self._record()
         a0 = self.agents[0]
         return self._obs(obs), self.env.state().astype(np.float32), float(rew[a0]), bool(term[a0]), bool(trunc[a0])
+
+    def reference_returns(self):
+        """No known random and optimal returns (envs/targets.py has them)."""
+        return None
 
     def rng_state(self):
         """The generator behind reset(): its state as plain data, for checkpoints."""

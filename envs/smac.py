@@ -2,6 +2,7 @@
 
 - `smax` (default): JaxMARL's SMAX with its heuristic enemy, jitted on the CPU. Installable with pip.
 - `sc2`: oxwhirl's SMAC on StarCraft II (`smac.env.StarCraft2Env`), difficulty "7" as in the paper's baselines.
+- `targets`: the known-answer task of envs/targets.py (map names "NxA" or "NxA+L"), no battles.
 
 Per step: observations (N, obs_dim), the global state, available actions (N, n_actions), the team reward,
 terminated (the battle ended), truncated (the time limit), and whether the battle was won.
@@ -9,6 +10,8 @@ terminated (the battle ended), truncated (the time limit), and whether the battl
 import os
 
 import numpy as np
+
+from envs.targets import DiscreteTargets, parse_conf
 
 PAPER_MAPS = ["2s3z", "3s_vs_4z", "MMM", "3s5z", "3s_vs_5z", "5m_vs_6m"]  # Table 1
 
@@ -54,8 +57,10 @@ def check_env_args(map_name: str, backend: str) -> None:
         if not os.path.isdir(sc2path):
             raise ValueError(f"the sc2 backend needs StarCraft II at $SC2PATH (looked in {sc2path}); see "
                              "https://github.com/oxwhirl/smac#installing-starcraft-ii")
+    elif backend == "targets":
+        parse_conf(map_name, "--map-name")
     else:
-        raise ValueError(f"unknown --backend {backend!r}; choose from smax, sc2")
+        raise ValueError(f"unknown --backend {backend!r}; choose from smax, sc2, targets")
 
 
 class SMAX:
@@ -144,6 +149,10 @@ class SMAX:
         self._steps = None
         return path + ".gif"
 
+    def reference_returns(self):
+        """No known random and optimal returns (envs/targets.py has them)."""
+        return None
+
     def rng_state(self):
         """The JAX key behind reset() and step(), as plain data, for checkpoints."""
         return np.asarray(self._key).tolist()
@@ -183,6 +192,9 @@ class StarCraft2:
         truncated = bool(info.get("episode_limit", False))
         return (*self._arrays(), float(reward), ended and not truncated, truncated, bool(info.get("battle_won", False)))
 
+    def reference_returns(self):
+        return None
+
     def rng_state(self):
         """StarCraft II's own randomness cannot be saved: resumed sc2 runs are not bit-reproducible."""
         return None
@@ -196,4 +208,4 @@ class StarCraft2:
 
 def make_env(map_name: str, backend: str = "smax", seed: int = 0):
     check_env_args(map_name, backend)
-    return (SMAX if backend == "smax" else StarCraft2)(map_name, seed)
+    return {"smax": SMAX, "sc2": StarCraft2, "targets": DiscreteTargets}[backend](map_name, seed)

@@ -367,19 +367,6 @@ def test_ppo_loss_one_ratio_per_agent_and_clipping():
     assert not torch.allclose(ratio, torch.full((1, 3), 0.825))
 
 
-@pytest.mark.parametrize("mode", ["std", "return-range"])
-def test_advantage_scale(mode):
-    env = MaMuJoCo("HalfCheetah", "2x3", 0, max_episode_steps=5)
-    learner = Learner(Args(**TINY, adv_norm=mode), env, torch.device("cpu"))
-    adv = torch.tensor([[1.0, -1.0], [3.0, -3.0]])
-    wide, narrow = torch.linspace(0, 100, 101), torch.linspace(0, 0.5, 101)
-    if mode == "std":  # sample std of 1, -1, 3, -3
-        assert learner.advantage_scale(adv, wide) == pytest.approx(math.sqrt(20 / 3))
-    else:  # P95 - P5 of the targets, but never below 1
-        assert learner.advantage_scale(adv, wide) == pytest.approx(90.0)
-        assert learner.advantage_scale(adv, narrow) == 1.0
-
-
 # --- learning: the world model learns the team reward of real HalfCheetah data --------------------------------
 def test_world_model_learns_reward_of_real_halfcheetah_data():
     env = MaMuJoCo("HalfCheetah", "2x3", 0, max_episode_steps=100)

@@ -229,7 +229,9 @@ def test_predicted_unavailable_actions_are_never_imagined(env_3m):
         last.bias[[0, 1, 5]] = -5.0
     h = torch.randn(64, 3, args.deter_dim)
     z = learner.wm.sample(learner.wm.logits(torch.randn(64, 3, 16)))
-    traj = imagine(learner.wm, learner.actor, h, z, horizon=6)
+    start = torch.ones(64, 3, 8, dtype=torch.bool)
+    start[..., [0, 1, 5]] = False  # the real mask at the start states says the same
+    traj = imagine(learner.wm, learner.actor, h, z, 6, start)
     picked = traj["a"].argmax(-1)
     assert not torch.isin(picked, torch.tensor([0, 1, 5])).any()
     assert len(picked.unique()) >= 4  # the rest are sampled
@@ -347,7 +349,7 @@ def run_script(tmp_path, *flags):
 
 
 @pytest.mark.parametrize("extra", [[], ["--default-action", "noop", "--cf-horizon", "0", "--train-every", "100",
-                                        "--reward-scale", "10"]])
+                                        "--reward-scale", "1"]])
 def test_smoke_run_writes_win_rates(tmp_path, extra):
     out = run_script(tmp_path, *TINY_FLAGS, *extra, "--save-model")
     assert out.returncode == 0, out.stderr[-3000:]
@@ -368,6 +370,8 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     evals = [r for r in rows if "eval/win_rate" in r]
     # at the first battle end after step 100 (the run may end inside a battle before a second one)
     assert evals and evals[0]["global_step"] >= 100 and all(0 <= r["eval/win_rate"] <= 1 for r in evals)
+    # sampled actions (Table 1's measure) and greedy ones beside them
+    assert all(0 <= r["eval/greedy_win_rate"] <= 1 and 1 <= r["eval/greedy_episodic_length"] <= 100 for r in evals)
     assert all(1 <= r["eval/episodic_length"] <= 100 for r in evals)  # a battle: one step at least, SMAX's cap 100
     # the replay learns from --reward-scale x the environment's reward; the logged returns stay the environment's
     replay = torch.load(run_dir / "checkpoint.pt", weights_only=True)["replay"]
@@ -375,7 +379,7 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     # complete battles between reset rows; the oldest is dropped, its start may have been overwritten (the buffer
     # holds --total-timesteps rows, and every battle adds a reset row)
     stored = [replay["reward"][a + 1:b].sum().item() for a, b in zip(starts, starts[1:])][1:]
-    scale = 10.0 if "--reward-scale" in extra else 1.0
+    scale = 1.0 if "--reward-scale" in extra else 10.0  # default on smax: 10
     logged = [scale * r["charts/episodic_return"] for r in episodes]
     assert len(stored) >= 2 and any(stored == pytest.approx(logged[i:i + len(stored)], rel=1e-5, abs=1e-6)
                                     for i in range(len(logged)))

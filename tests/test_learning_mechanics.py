@@ -1,0 +1,246 @@
+"""The mechanisms whose silent failure ruins learning, checked by hand in both scripts: the PPO ratio against the
+old policy, the entropy bonus's sign, the slow critic's EMA, the filter's reset at episode starts, the termination
+weights, the advantage normalisation and the common random numbers of the counterfactual branches."""
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import macd_mamujoco  # noqa: E402
+import macd_smac  # noqa: E402
+from envs.smac import make_env as make_smac_env  # noqa: E402
+from envs.targets import DiscreteTargets, Targets  # noqa: E402
+
+TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41,
+            seq_len=6, imag_batch_size=3, imag_horizon=4)
+MODULES = [macd_mamujoco, macd_smac]
+
+
+def setup(module, steps=60, seed=0, **kw):
+    """A learner of `module` on a small known-answer task and a replay of random actions (episodes of 25 steps)."""
+    torch.manual_seed(seed)
+    discrete = module is macd_smac
+    env = DiscreteTargets("2x3", seed=seed) if discrete else Targets("2x2")
+    learner = module.Learner(module.Args(**(TINY | kw)), env, torch.device("cpu"))
+    replay = module.Replay(steps + 10, env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
+    rng = np.random.default_rng(seed)
+    zero = np.zeros((env.n_agents, env.act_dim), np.float32)
+    extra = {}
+    while replay.size < steps:
+        out = env.reset() if discrete else env.reset(seed=int(rng.integers(1 << 30)))
+        obs, state, *rest = out
+        if discrete:
+            extra = {"avail": rest[0]}
+        replay.add(obs=obs, state=state, prev_act=zero, reward=0.0, cont=1.0, first=1.0, **extra)
+        done = False
+        while not done:
+            if discrete:
+                a = np.eye(env.n_actions, dtype=np.float32)[rng.integers(0, env.n_actions, env.n_agents)]
+                obs, state, avail, r, term, trunc, _ = env.step(a.argmax(-1))
+                extra = {"avail": avail}
+            else:
+                a = rng.uniform(-1, 1, (env.n_agents, env.act_dim)).astype(np.float32)
+                obs, state, r, term, trunc = env.step(a)
+            replay.add(obs=obs, state=state, prev_act=a, reward=r, cont=float(not term), first=0.0, **extra)
+            done = term or trunc
+    return learner, replay, rng
+
+
+def actor_logp(module, learner, d):
+    x = torch.cat([d["h"], d["z"]], -1)
+    extra = (d["avail"],) if module is macd_smac else ()
+    with torch.no_grad():
+        return learner.actor.log_prob_entropy(x, d["u"], *extra)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_ppo_ratio_is_taken_against_the_policy_that_imagined(module):
+    """Eq. 12's rho = pi_new / pi_old: after one update, the second update's ratios and surrogate are those of the
+    current actor against the stored log-probabilities of the imagining actor, by hand."""
+    learner, replay, rng = setup(module, actor_lr=3e-2)
+    d = learner.imagination_batch(replay, rng)
+    B, N = d["logp"].shape
+    adv, mb = torch.randn(B, N), torch.arange(B)
+    first = learner.ppo_update(d, adv, mb)
+    assert first["losses/clipfrac"] == 0.0  # the imagining actor itself: every ratio is 1
+    logp = actor_logp(module, learner, d)[0]
+    ratio = (logp - d["logp"]).exp()
+    clipped = torch.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv).sum(-1)
+    second = learner.ppo_update(d, adv, mb)
+    assert second["losses/clipfrac"] == pytest.approx(((ratio - 1).abs() > 0.2).float().mean().item())
+    assert second["losses/clipfrac"] > 0.05  # the first update moved the policy: the trust region is in play
+    assert second["losses/actor"] == pytest.approx(-(d["weight"] * clipped).mean().item(), rel=1e-4)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_entropy_bonus_raises_the_entropy(module):
+    """With zero advantages, an update follows the entropy bonus alone: the policy's entropy goes up."""
+    learner, replay, rng = setup(module, actor_lr=1e-2, ent_coef=0.1)
+    d = learner.imagination_batch(replay, rng)
+    before = actor_logp(module, learner, d)[1].mean()
+    for _ in range(3):
+        learner.ppo_update(d, torch.zeros_like(d["logp"]), torch.arange(len(d["logp"])))
+    assert actor_logp(module, learner, d)[1].mean() > before + 0.01
+
+
+def test_mamujoco_entropy_weight_stays_constant_by_default():
+    """The authors' MaMuJoCo counterfactual learner never anneals its 0.01 (REFERENCE.md section 2)."""
+    learner, replay, rng = setup(macd_mamujoco)
+    d = learner.imagination_batch(replay, rng)
+    learner.ppo_update(d, torch.zeros_like(d["logp"]), torch.arange(len(d["logp"])))
+    assert learner.ent_coef == 0.01 and macd_mamujoco.Args().ent_decay == 1.0
+    assert macd_smac.Args().ent_decay == 0.99998  # their SMAC learner does anneal
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_slow_critic_moves_by_its_ema_fraction(module):
+    learner, replay, rng = setup(module, critic_lr=1e-2)
+    d = learner.imagination_batch(replay, rng)
+    slow = [p.clone() for p in learner.slow_critic.parameters()]
+    learner.ppo_update(d, torch.zeros_like(d["logp"]), torch.arange(len(d["logp"])))
+    fast = list(learner.critic.parameters())
+    assert any(not torch.equal(p, q) for p, q in zip(slow, fast))  # the critic moved
+    for old, new, p in zip(slow, learner.slow_critic.parameters(), fast):
+        assert torch.allclose(new, 0.98 * old + 0.02 * p, atol=1e-7)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_filter_starts_afresh_at_an_episode_start_inside_a_sequence(module):
+    """observe() over a replayed sequence with an episode start at step k: from k on, the deterministic state h and
+    the posterior equal those of a filter started at k."""
+    learner, replay, _ = setup(module)
+    starts = np.flatnonzero(replay.data["first"][:replay.size])
+    k = 7
+    s = starts[1] - k  # a window whose step k is the second episode's first step
+    batch = {key: torch.as_tensor(v[s:s + 20])[:, None] for key, v in replay.data.items()}
+    assert batch["first"][k] == 1 and batch["first"][:k].sum() == 0
+    wm = learner.wm
+    with torch.no_grad():
+        h, _, prior, post = wm.observe(batch["obs"], batch["prev_act"], batch["first"])
+        h2, _, prior2, post2 = wm.observe(batch["obs"][k:], batch["prev_act"][k:], batch["first"][k:])
+    assert not torch.allclose(h[k - 1], h2[0], atol=1e-3)  # the state before the start is another one ...
+    assert torch.allclose(h[k], h2[0], atol=1e-6) and torch.allclose(post[k], post2[0], atol=1e-5)  # ... reset
+
+
+def test_imagination_weights_by_hand():
+    start = torch.tensor([1.0, 0.0, 0.5])
+    cont = torch.tensor([[0.9, 1.0, 1.0], [0.8, 1.0, 0.5], [0.1, 0.1, 0.1]])  # c_1..c_3 predicted at x_1..x_3
+    w = macd_mamujoco.imagination_weights(start, cont)
+    assert torch.allclose(w, torch.tensor([[1.0, 0.0, 0.5], [0.9, 0.0, 0.5], [0.72, 0.0, 0.25]]))
+    assert torch.equal(macd_smac.imagination_weights(start, cont), w)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_rollouts_from_terminal_start_states_carry_no_weight(module):
+    learner, replay, rng = setup(module)
+    replay.data["cont"][:] = 0.0  # every stored state terminal
+    d = learner.imagination_batch(replay, rng)
+    assert torch.equal(d["weight"], torch.zeros_like(d["weight"]))
+    replay.data["cont"][:] = 1.0
+    d = learner.imagination_batch(replay, rng)
+    start = d["weight"].view(TINY["imag_horizon"], -1)[0]
+    assert torch.equal(start, torch.ones_like(start))
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_normalize_advantages_by_hand(module):
+    adv = torch.tensor([[1.0, 0.0], [3.0, 0.0], [2.0, 0.0], [6.0, 0.0]])  # agent 1 has no effect
+    targets = torch.linspace(0, 100, 101)
+    std = adv.std().item()  # over all entries: 1, 3, 2, 6 and four zeros
+    out, scale = module.normalize_advantages(adv, targets, "std", 1e-4)
+    assert scale == pytest.approx(std + 1e-4) and torch.allclose(out, (adv - 1.5) / (std + 1e-4))
+    out, _ = module.normalize_advantages(adv, targets, "agent-std", 1e-4)
+    assert torch.allclose(out[:, 0], (adv[:, 0] - 3.0) / (std + 1e-4)) and torch.equal(out[:, 1], torch.zeros(4))
+    out, scale = module.normalize_advantages(adv, targets, "return-range", 1e-4)
+    assert scale == pytest.approx(90.0) and torch.allclose(out, adv / 90.0)
+    assert module.normalize_advantages(adv, targets / 1000, "return-range", 1e-4)[1] == 1.0  # never magnified
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_counterfactual_branches_share_every_random_number(module):
+    """Branches whose first joint actions are equal must get equal Q, whatever the rollout samples after them
+    (latents, actions, and in macd_smac the imagined available actions); the rollouts themselves are random."""
+    learner, _, _ = setup(module)
+    wm, N = learner.wm, 2
+    S = wm.groups * wm.classes
+    with torch.no_grad():
+        for head in (wm.reward_head, learner.slow_critic.head):  # not the zero init: Q of order 1
+            torch.nn.init.normal_(head[-1].weight, std=0.3)
+        if module is macd_smac:
+            torch.nn.init.normal_(wm.avail_head[-1].weight, std=1.0)  # imagined availability is random
+    h = torch.randn(16, N, wm.deter_dim)
+    z = wm.sample(wm.logits(torch.randn(16, N, S)))
+    a = torch.zeros(16, N, wm.comm.embed[0].in_features - S - N)
+    first = module.coalition_actions(a, module.macd_coalitions(N)[0], 0.0)  # three branches, all the same
+    q1, q2 = (module.counterfactual_q(wm, learner.actor, learner.slow_critic, h, z, first, 4, 0.99) for _ in range(2))
+    assert (q1 - q1[:, :1]).abs().max() < 1e-5
+    assert (q1 - q2).abs().max() > 0.05
+
+
+def test_smac_imagination_starts_from_the_real_available_actions():
+    """At the replayed start states the real mask is known and used; later steps sample the predicted Bernoulli."""
+    learner, _, _ = setup(macd_smac)
+    wm = learner.wm
+    with torch.no_grad():  # the predictor says: action 0 is never available, the others always
+        wm.avail_head[-1].weight.zero_()
+        wm.avail_head[-1].bias.fill_(8.0)
+        wm.avail_head[-1].bias[0] = -8.0
+    h, z = torch.randn(200, 2, wm.deter_dim), wm.sample(wm.logits(torch.randn(200, 2, 16)))
+    real = torch.zeros(200, 2, 3, dtype=torch.bool)
+    real[..., 0] = True  # the real mask: only action 0
+    traj = macd_smac.imagine(wm, learner.actor, h, z, 3, real)
+    assert (traj["a"][0].argmax(-1) == 0).all() and torch.equal(traj["avail"][0], real)
+    assert (traj["a"][1:].argmax(-1) != 0).all()
+
+
+def test_smac_imagined_availability_is_sampled_not_thresholded():
+    learner, _, _ = setup(macd_smac)
+    wm = learner.wm
+    with torch.no_grad():  # probability sigmoid(-1) = 0.27 for action 2, action 0 the likeliest (always kept)
+        wm.avail_head[-1].weight.zero_()
+        wm.avail_head[-1].bias.copy_(torch.tensor([3.0, -8.0, -1.0]))
+    h, z = torch.randn(4000, 2, wm.deter_dim), wm.sample(wm.logits(torch.randn(4000, 2, 16)))
+    avail = wm.avail(h, z).float().mean((0, 1))
+    assert avail[0] == 1.0 and avail[1] < 0.01 and avail[2] == pytest.approx(1 / (1 + math.e), abs=0.02)
+
+
+def test_smac_attack_chances_survive_in_imagination_on_real_smax_data():
+    """A world model trained briefly (150 updates) on random SMAX 3m battles: of the attacks really available one
+    step after a replayed state, the imagined mask (one prior step ahead) keeps the predicted probability's share,
+    about 21 %, where a 0.5 threshold kept 0.6 % (as on 2s3z, README Measurements)."""
+    env = make_smac_env("3m", "smax", seed=0)
+    torch.manual_seed(0)
+    args = macd_smac.Args(**(TINY | dict(seq_len=16, model_batch_size=16, model_epochs=150, model_lr=1e-3)))
+    learner = macd_smac.Learner(args, env, torch.device("cpu"))
+    replay = macd_smac.Replay(3000, env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
+    rng = np.random.default_rng(0)
+    zero = np.zeros((env.n_agents, env.act_dim), np.float32)
+    while replay.size < 2900:
+        obs, state, avail = env.reset()
+        replay.add(obs=obs, state=state, prev_act=zero, reward=0.0, cont=1.0, first=1.0, avail=avail)
+        done = False
+        while not done:
+            a = np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
+            obs, state, avail, r, term, trunc, _ = env.step(a.argmax(-1))
+            replay.add(obs=obs, state=state, prev_act=a, reward=r, cont=float(not term), first=0.0, avail=avail)
+            done = term or trunc
+    learner.train_model(replay, rng)
+    batch = replay.sample(np.random.default_rng(1), 64, 16, "cpu")
+    wm = learner.wm
+    with torch.no_grad():
+        h, z = wm.observe(batch["obs"], batch["prev_act"], batch["first"])[:2]
+        h1, z1 = wm.img_step(h[:-1], z[:-1], batch["prev_act"][1:])  # one prior step, with the real actions
+        imagined = wm.avail(h1, z1)
+        prob = torch.sigmoid(wm.avail_head(macd_smac.with_agent_id(torch.cat([h1, z1], -1))))
+    real = batch["avail"][1:] > 0
+    real[..., :env.first_attack] = False  # the attacks only
+    keep = (batch["first"][1:] == 0)[..., None, None] & real
+    assert keep.sum() > 100
+    survive = imagined[keep].float().mean().item()
+    assert survive > 0.15 and survive == pytest.approx(prob[keep].mean().item(), abs=0.05), survive

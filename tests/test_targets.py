@@ -1,0 +1,108 @@
+"""The known-answer tasks (envs/targets.py): their answers by hand, and short learning runs of both scripts that a
+broken credit rule or a flipped advantage fails."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+from envs.mamujoco import make_env as make_mamujoco_env  # noqa: E402
+from envs.smac import make_env as make_smac_env  # noqa: E402
+from envs.targets import STEP, DiscreteTargets, Targets, normalized_return, parse_conf  # noqa: E402
+
+
+def test_conf_parsing_and_errors():
+    assert parse_conf("4x2", "--agent-conf") == (4, 2, 0) and parse_conf("8x5+2", "--map-name") == (8, 5, 2)
+    for bad in ("4", "0x2", "4x2+", "4x2-1", "x2"):
+        with pytest.raises(ValueError, match="is not NxA or NxA.L"):
+            parse_conf(bad, "--agent-conf")
+    with pytest.raises(ValueError, match="Targets draws no video"):
+        make_mamujoco_env("Targets", "2x2", render_mode="rgb_array")
+
+
+def test_continuous_targets_dynamics_reward_and_lazy_agents():
+    env = make_mamujoco_env("Targets", "2x2+1")
+    assert (env.n_agents, env.obs_dim, env.act_dim, env.state_dim, env.max_steps) == (3, 4, 2, 12, 25)
+    obs, state = env.reset(seed=3)
+    assert np.array_equal(obs[:, :2], env.pos.astype(np.float32)) and np.array_equal(obs[:, 2:], env.goal.astype(np.float32))
+    assert np.array_equal(state, obs.flatten()) and np.array_equal(state[env.obs_index], obs)
+    pos, lazy = env.pos.copy(), env.pos[2].copy()
+    a = np.array([[1.0, -0.5], [0.2, 0.0], [1.0, 1.0]], np.float32)
+    obs, state, r, term, trunc = env.step(a)
+    expected = np.clip(pos[:2] + STEP * a[:2], -1, 1)
+    assert np.allclose(env.pos[:2], expected) and np.array_equal(env.pos[2], lazy)  # the lazy agent never moves
+    assert r == pytest.approx(-np.linalg.norm(expected - env.goal[:2], axis=-1).mean())  # lazy agent: no term
+    assert not term and not trunc
+    for _ in range(24):
+        *_, term, trunc = env.step(a)
+    assert trunc and not term
+
+
+def test_continuous_references_optimum_by_hand_and_random_by_simulation():
+    env = Targets("1x1", max_episode_steps=4)  # one agent, one dimension
+    env.reset(seed=0)
+    goal, start = env.goal.copy(), env.pos.copy()
+    # optimum: straight at the target at full speed, then stay: distance max(0, d - k STEP) after step k
+    d = abs(goal - start).item()
+    assert env.references[1] == pytest.approx(-sum(max(0.0, d - k * STEP) for k in range(1, 5)))
+    # uniform random actions: the per-episode Monte-Carlo estimate against an independent one
+    rng, total = np.random.default_rng(1), 0.0
+    for _ in range(4000):
+        p = start.copy()
+        for _ in range(4):
+            p = np.clip(p + STEP * rng.uniform(-1, 1, p.shape), -1, 1)
+            total -= abs(p - goal).item()
+    assert env.references[0] == pytest.approx(total / 4000, abs=0.06)
+    assert env.references[0] < env.references[1]
+
+
+def test_normalized_return_is_zero_for_random_and_one_for_the_optimum():
+    refs = [(-10.0, -2.0), (-6.0, -1.0)]
+    assert normalized_return([-10.0, -6.0], refs) == 0.0 and normalized_return([-2.0, -1.0], refs) == 1.0
+    assert normalized_return([-6.0, -3.5], refs) == pytest.approx((-9.5 + 16) / 13)
+    env = Targets("2x2")  # the optimal policy, played in the env, scores 1
+    returns, references = [], []
+    for seed in range(3):
+        env.reset(seed=seed)
+        references.append(env.reference_returns())
+        total = 0.0
+        for _ in range(env.max_steps):
+            total += env.step(np.clip((env.goal - env.pos) / STEP, -1, 1))[2]
+        returns.append(total)
+    assert normalized_return(returns, references) == pytest.approx(1.0)
+
+
+def test_discrete_targets():
+    env = make_smac_env("3x4+1", "targets", seed=0)
+    assert isinstance(env, DiscreteTargets) and (env.n_agents, env.n_actions, env.obs_dim) == (4, 4, 8)
+    obs, state, avail = env.reset()
+    target = env.target.copy()
+    assert avail.all() and np.array_equal(obs[:, :4].argmax(-1), target) and np.array_equal(state, obs.flatten())
+    lazy_cell = env.cell[3]
+    actions = target.copy()
+    actions[1] = (actions[1] + 1) % 4  # agent 1 misses; the lazy agent 3's action does not count
+    actions[3] = (actions[3] + 1) % 4
+    obs, _, _, r, term, trunc, won = env.step(actions)
+    assert r == pytest.approx(2 / 3) and not term and not trunc and not won
+    assert np.array_equal(obs[:3, 4:].argmax(-1), actions[:3]) and obs[3, 4:].argmax() == lazy_cell  # the cells
+    assert np.array_equal(env.target, target)  # drawn per episode
+    assert env.reference_returns() == (25 / 4, 25.0)
+    with pytest.raises(ValueError, match="--map-name '3' is not NxA"):
+        make_smac_env("3", "targets")
+
+
+# --- learning: short runs that a broken learner fails ------------------------------------------------------------
+def learning_run(tmp_path, script, *flags):
+    """Train on the grid file's small known-answer settings (results/known_answer/*.yaml) for a short budget;
+    return the last evaluation's normalised return."""
+    out = subprocess.run([sys.executable, os.path.join(ROOT, script), "--runs-dir", str(tmp_path), *flags],
+                         capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (run_dir,) = tmp_path.iterdir()
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in rows if "eval/normalized_return" in r][-1]["eval/normalized_return"]
