@@ -39,7 +39,20 @@ def normalized_return(returns, references) -> float:
     return float((np.sum(returns) - random_) / (optimal - random_))
 
 
-class Targets:
+class _Task:
+    """What both tasks share: one numpy generator, saved and restored by the checkpoints."""
+
+    def rng_state(self):
+        return self.rng.bit_generator.state
+
+    def set_rng_state(self, state):
+        self.rng.bit_generator.state = state
+
+    def close(self):
+        pass
+
+
+class Targets(_Task):
     """Continuous targets; shaped like envs.mamujoco.MaMuJoCo (obs (N+L, 2A): own position then own target)."""
 
     def __init__(self, agent_conf: str, max_episode_steps: int = EPISODE_STEPS, render_mode: str | None = None):
@@ -91,17 +104,8 @@ class Targets:
         """(expected return of uniform random actions, optimal return) of the current episode."""
         return self.references
 
-    def rng_state(self):
-        return self.rng.bit_generator.state
 
-    def set_rng_state(self, state):
-        self.rng.bit_generator.state = state
-
-    def close(self):
-        pass
-
-
-class DiscreteTargets:
+class DiscreteTargets(_Task):
     """Discrete targets; shaped like envs.smac.SMAX. Obs (N+L, 2A): the one-hot of the agent's target, drawn per
     episode, and the one-hot of its cell, which is its last action (random at the reset)."""
 
@@ -133,12 +137,3 @@ class DiscreteTargets:
 
     def reference_returns(self):
         return (self.max_steps / self.n_actions, float(self.max_steps))
-
-    def rng_state(self):
-        return self.rng.bit_generator.state
-
-    def set_rng_state(self, state):
-        self.rng.bit_generator.state = state
-
-    def close(self):
-        pass

@@ -97,12 +97,31 @@ def test_discrete_targets():
 
 
 # --- learning: short runs that a broken learner fails ------------------------------------------------------------
-def learning_run(tmp_path, script, *flags):
+def learning_run(tmp_path, script, *flags, metric="eval/normalized_return"):
     """Train on the grid file's small known-answer settings (results/known_answer/*.yaml) for a short budget;
     return the last evaluation's normalised return."""
+    env = dict(os.environ, OMP_NUM_THREADS="1")  # float sums depend on the thread count: one, on every machine
     out = subprocess.run([sys.executable, os.path.join(ROOT, script), "--runs-dir", str(tmp_path), *flags],
-                         capture_output=True, text=True, cwd=ROOT, timeout=900)
+                         capture_output=True, text=True, cwd=ROOT, timeout=900, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     (run_dir,) = tmp_path.iterdir()
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    return [r for r in rows if "eval/normalized_return" in r][-1]["eval/normalized_return"]
+    return [r for r in rows if metric in r][-1][metric]
+
+
+KNOWN_ANSWER_DISCRETE = [  # results/known_answer/targets_discrete.yaml's settings, a shorter budget
+    "--backend", "targets", "--map-name", "2x3", "--total-timesteps", "1000", "--learning-starts", "100",
+    "--train-every", "50", "--eval-interval", "1000", "--eval-episodes", "16", "--seq-len", "10", "--model-epochs", "30",
+    "--model-batch-size", "64", "--model-lr", "1e-3", "--imag-epochs", "1", "--imag-batch-size", "16",
+    "--imag-horizon", "5", "--ppo-epochs", "4", "--ppo-minibatch-size", "200", "--hidden-dim", "32", "--deter-dim", "32",
+    "--stoch-groups", "4", "--stoch-classes", "4", "--heads", "2", "--ff-dim", "64", "--comm-layers", "1",
+    "--cf-horizon", "2", "--cf-batch-size", "8192"]
+
+
+def test_macd_learns_the_discrete_targets_task(tmp_path):
+    """2 agents, 3 actions, 1000 env steps, seeds 1 and 3 (half a minute each on one core): the greedy MACD policy's
+    mean normalised return is well above random (0). Measured: 0.74 and 0.93; with the advantages' sign flipped
+    -0.50 and -0.50; with each agent given the other's advantage 0.33 and 0.11."""
+    scores = [learning_run(tmp_path / seed, "macd_smac.py", *KNOWN_ANSWER_DISCRETE, "--seed", seed,
+                           metric="eval/greedy_normalized_return") for seed in ("1", "3")]
+    assert np.mean(scores) > 0.5, scores
