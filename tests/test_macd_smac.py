@@ -226,8 +226,8 @@ def test_predicted_unavailable_actions_are_never_imagined(env_3m):
     with torch.no_grad():  # the predictor says: actions 0, 1 and 5 are never available
         last = learner.wm.avail_head[-1]
         last.weight.zero_()
-        last.bias.fill_(5.0)
-        last.bias[[0, 1, 5]] = -5.0
+        last.bias.fill_(30.0)
+        last.bias[[0, 1, 5]] = -30.0  # probability 1e-13: sampled, never available
     h = torch.randn(64, 3, args.deter_dim)
     z = learner.wm.sample(learner.wm.logits(torch.randn(64, 3, 16)))
     start = torch.ones(64, 3, 8, dtype=torch.bool)
@@ -269,7 +269,7 @@ class HandWorld:
     def reward_cont(self, h, z):
         return h[:, 0, 2], torch.ones(h.shape[0])
 
-    def avail(self, h, z):
+    def avail(self, h, z, uniform=None):
         return torch.ones_like(h, dtype=torch.bool)
 
 
