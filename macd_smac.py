@@ -167,8 +167,9 @@ class Args:
     and all agents, as the authors' counterfactual learners; "agent-std": centred per agent instead, so that an
     agent without effect keeps exactly 0; "return-range": A / max(1, P95 - P5 of the Eq. 8 targets), DreamerV3's
     scale, not centred (README, Measurements)"""
-    adv_eps: float = 1e-4
-    """added to the std by "std" and "agent-std" (authors' code: 1e-4)"""
+    adv_eps: float = 0.01
+    """added to the std by "std" and "agent-std", so that noise-sized advantages stay small (authors' code: 1e-4;
+    0.01 scored 0.95 and 0.85 against 0.73 and 0.66 on the discrete known-answer task, docs/known_answer.md)"""
     critic_ema: float = 0.02
     """fraction of the slow target critic moved towards the critic after each update (authors' code)"""
 

@@ -120,8 +120,8 @@ KNOWN_ANSWER_DISCRETE = [  # results/known_answer/targets_discrete.yaml's settin
 
 def test_macd_learns_the_discrete_targets_task(tmp_path):
     """2 agents, 3 actions, 1000 env steps, seeds 1 and 3 (half a minute each on one core): the greedy MACD policy's
-    mean normalised return is well above random (0). Measured: 0.74 and 0.93; with the advantages' sign flipped
-    -0.50 and -0.50; with each agent given the other's advantage 0.33 and 0.11."""
+    mean normalised return is well above random (0). Measured: 0.97 and 0.75 (seed 2: 0.86); with the advantages'
+    sign flipped -0.50 and -0.47; with each agent given the other's advantage 0.21 and -0.48."""
     scores = [learning_run(tmp_path / seed, "macd_smac.py", *KNOWN_ANSWER_DISCRETE, "--seed", seed,
                            metric="eval/greedy_normalized_return") for seed in ("1", "3")]
     assert np.mean(scores) > 0.5, scores

@@ -1,0 +1,9 @@
+# Did the review's fixes change learning on HalfCheetah 2x3? One seed of MACD with this version's code,
+# at R20k's reduced settings (results/issue7/fig4_credit.yaml) for half its steps.
+# Run: python benchmark.py --grid results/review_fixes/after_halfcheetah_short.yaml --results-dir results/review_fixes
+name: after_halfcheetah_short
+script: macd_mamujoco
+env_ids: [HalfCheetah/2x3]
+variants: {credit: [macd]}
+seeds: [1]
+extra: --total-timesteps 10000 --model-epochs 50 --imag-epochs 2 --ppo-epochs 2 --imag-batch-size 4 --checkpoint-interval 2000 --eval-interval 2000 --eval-episodes 3
