@@ -162,13 +162,15 @@ class Args:
     and all agents, as the authors' counterfactual learners; "agent-std": centred per agent instead, so that an
     agent without effect keeps exactly 0; "return-range": A / max(1, P95 - P5 of the Eq. 8 targets), DreamerV3's
     scale, not centred (README, Measurements)"""
-    adv_eps: float = 1e-4
-    """added to the std by "std" and "agent-std" (authors' code: 1e-4)"""
+    adv_eps: float = 0.01
+    """added to the std by "std" and "agent-std", so that noise-sized advantages stay small (authors' code: 1e-4;
+    0.01 scored 0.95 and 0.85 against 0.73 and 0.66 on the discrete known-answer task, docs/known_answer.md)"""
     critic_ema: float = 0.02
     """fraction of the slow target critic moved towards the critic after each update (authors' code)"""
-    actor_mean: Literal["free", "tanh"] = "free"
-    """free: u ~ N(mu, std), a = tanh(u) squashed into the bounds; tanh: DreamerV3's actor, u ~ N(tanh(mu), std),
-    a = u clipped to the bounds (the mean cannot drift into saturation)"""
+    actor_mean: Literal["free", "tanh"] = "tanh"
+    """tanh: DreamerV3's actor, u ~ N(tanh(mu), std), a = u clipped to the bounds (the mean cannot drift into
+    saturation; 0.80 against 0.73 on the continuous known-answer task, docs/known_answer.md); free: u ~ N(mu, std),
+    a = tanh(u) squashed into the bounds"""
     min_std: float = 0.1
     """lowest actor std before the tanh (DreamerV3)"""
     max_std: float = 1.0
@@ -474,10 +476,10 @@ class WorldModel(nn.Module):
 # Actor pi_i(a_i | x_{i,t}) (decentralized execution, Sec. 3.2) and critic V(x_t; psi) (Eq. 8)
 # ---------------------------------------------------------------------------------------------------------------
 class Actor(nn.Module):
-    """Gaussian u ~ N(mu, std), squashed a = center + scale * tanh(u) into each agent's bounds (or with
-    --actor-mean tanh, u ~ N(tanh(mu), std) and a = center + scale * clip(u, -1, 1)); padded action entries are zeroed
-    and excluded from log-probabilities and entropy. PPO ratios use log N(u), since the squashing is the same under
-    the old and new policy and cancels."""
+    """Gaussian u ~ N(tanh(mu), std) with a = center + scale * clip(u, -1, 1) in each agent's bounds (DreamerV3; with
+    --actor-mean free, u ~ N(mu, std) and a = center + scale * tanh(u)); padded action entries are zeroed and
+    excluded from log-probabilities and entropy. PPO ratios use log N(u): the map from u to a is the same under the
+    old and new policy."""
 
     def __init__(self, args: Args, x_dim: int, n_agents: int, act_low, act_high, act_mask):
         super().__init__()

@@ -244,3 +244,33 @@ def test_smac_attack_chances_survive_in_imagination_on_real_smax_data():
     assert keep.sum() > 100
     survive = imagined[keep].float().mean().item()
     assert survive > 0.15 and survive == pytest.approx(prob[keep].mean().item(), abs=0.05), survive
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_layernorm_gru_by_hand(module):
+    """--gru layernorm: DreamerV3's cell, h' = u c + (1 - u) h with [r, c, u] = LayerNorm(W [x, h]), c = tanh(sig(r) c),
+    u = sig(u - 1)."""
+    learner = setup(module, gru="layernorm")[0]
+    cell = learner.wm.gru
+    assert isinstance(cell, module.LayerNormGRUCell)
+    x, h = torch.randn(5, 32), torch.randn(5, 32)
+    with torch.no_grad():
+        r, c, u = torch.nn.functional.layer_norm(torch.cat([x, h], -1) @ cell.linear.weight.T, (96,)).chunk(3, -1)
+        u = torch.sigmoid(u - 1)
+        assert torch.allclose(cell(x, h), u * torch.tanh(torch.sigmoid(r) * c) + (1 - u) * h, atol=1e-6)
+
+
+def test_bounded_actor_mean_clips_instead_of_squashing():
+    """--actor-mean tanh (DreamerV3): u ~ N(tanh(mu), std), a = clip(u) in the bounds; the greedy action is tanh(mu)."""
+    free = setup(macd_mamujoco, actor_mean="free")[0]
+    bounded = setup(macd_mamujoco)[0]  # the default
+    bounded.actor.load_state_dict(free.actor.state_dict())
+    x = torch.randn(64, 2, free.wm.x_dim) * 30  # large inputs: means far outside [-1, 1]
+    with torch.no_grad():
+        mu = free.actor.dist(x).mean
+        assert torch.allclose(bounded.actor.dist(x).mean, torch.tanh(mu))
+        assert torch.allclose(bounded.actor.greedy(x), torch.tanh(mu)) and torch.allclose(free.actor.greedy(x),
+                                                                                          torch.tanh(mu))
+        noise = torch.randn(64, 2, 2)
+        a, u, _ = bounded.actor.sample(x, noise)
+        assert torch.equal(a, u.clamp(-1, 1)) and not torch.equal(a, torch.tanh(u))
