@@ -451,6 +451,9 @@ def test_smoke_run_of_each_ablation(tmp_path, extra, branches):
     (["--cf-horizon", "-1"], "--cf-horizon must be >= 0"),
     (["--imag-batch-size", "0"], "--imag-batch-size must be > 0"),
     (["--coma-samples", "0"], "--coma-samples must be > 0"),
+    (["--scenario", "Targets", "--agent-conf", "4"], "--agent-conf '4' is not NxA or NxA+L"),
+    (["--scenario", "Targets", "--capture-video"], "Targets draws no video"),
+    (["--adv-eps", "-1"], "--adv-eps must be >= 0"),
     pytest.param(["--cuda"], "--cuda given but torch sees no CUDA device",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
 ])

@@ -421,6 +421,9 @@ def test_smoke_run_of_each_ablation(tmp_path, extra):
     (["--map-name", "3m", "--backend", "sc2"], "the sc2 backend needs"),
     (["--default-action", "first"], "--default-action"),
     (["--world-model", "dide", "--state-error-episodes", "4"], "which SMAC maps lack"),
+    (["--backend", "targets", "--map-name", "4x5", "--default-action", "noop"], "the targets backend has no no-op"),
+    (["--backend", "targets", "--map-name", "4x5", "--capture-video"], "--capture-video draws SMAX battles only"),
+    (["--backend", "targets", "--map-name", "five"], "--map-name 'five' is not NxA"),
 ])
 def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
     out = run_script(tmp_path, *flags)

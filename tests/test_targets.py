@@ -125,3 +125,20 @@ def test_macd_learns_the_discrete_targets_task(tmp_path):
     scores = [learning_run(tmp_path / seed, "macd_smac.py", *KNOWN_ANSWER_DISCRETE, "--seed", seed,
                            metric="eval/greedy_normalized_return") for seed in ("1", "3")]
     assert np.mean(scores) > 0.5, scores
+
+
+def test_continuous_targets_run_logs_normalized_return_and_lazy_credit(tmp_path):
+    """A tiny Targets 2x2+1 run of macd_mamujoco.py: the evaluation's normalised return and every agent's credit,
+    the lazy one included, reach metrics.jsonl."""
+    tiny = ["--scenario", "Targets", "--agent-conf", "2x2+1", "--total-timesteps", "100", "--learning-starts", "50",
+            "--eval-interval", "50", "--eval-episodes", "2", "--model-epochs", "2", "--model-batch-size", "4",
+            "--seq-len", "8", "--imag-epochs", "1", "--imag-batch-size", "2", "--imag-horizon", "3", "--ppo-epochs", "1",
+            "--hidden-dim", "32", "--deter-dim", "32", "--stoch-groups", "4", "--stoch-classes", "4", "--heads", "2",
+            "--ff-dim", "64", "--cf-horizon", "2"]
+    score = learning_run(tmp_path, "macd_mamujoco.py", *tiny)
+    assert -3 < score < 1.5
+    (run_dir,) = tmp_path.iterdir()
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    updates = [r for r in rows if "credit/abs_adv_agent2" in r]
+    assert [r["global_step"] for r in updates] == [50, 75] and json.loads((run_dir / "args.json").read_text())[
+        "max_episode_steps"] == 25
