@@ -1,17 +1,18 @@
-"""Cooperative tasks with known answers: the learning check of both scripts (docs: README, "Known-answer tasks").
+"""Cooperative tasks with known answers: the learning check of both scripts (docs/known_answer.md).
 
 Each of N agents sees only its own private target and is rewarded for reaching it; the team reward is the mean of
 the agents' own terms, so agent i's action moves only term i, and the right credit for agent i is exactly its own
 term. L lazy agents ("NxA+L") observe a target too, but their actions change nothing and they have no term, so
 the right credit for them is zero. The optimum and the value of uniform random actions are known for every
-episode, so a run's greedy return is scored as `normalized_return`: 0 = uniform random actions, 1 = the optimum.
+episode, so an evaluation's return is scored as `normalized_return`: 0 = uniform random actions, 1 = the optimum.
 
 - `Targets` (continuous, `macd_mamujoco.py --scenario Targets --agent-conf 4x2`): agent i at position p_i in
   [-1, 1]^A with a target g_i drawn per episode; its action a_i in [-1, 1]^A moves it by STEP * a_i (clipped to the
   box); r_t = -mean_i |p_i - g_i| (Euclidean) after the move. Optimum: every coordinate moves straight at its
   target, which is closest at every step at once; random: estimated per episode over RANDOM_ROLLOUTS rollouts.
 - `DiscreteTargets` (`macd_smac.py --backend targets --map-name 4x5`): agent i sees its target t_i of A, drawn per
-  episode, and its cell, which its action sets; r_{t+1} = mean_i [a_i = t_i]. Optimum 1 a step, random 1/A a step.
+  episode, and its cell, which its action sets; r_{t+1} = mean_i [a_i = t_i], visible in o_{t+1}. Optimum 1 a step,
+  random 1/A a step.
 
 Interfaces: `Targets` is shaped like envs.mamujoco.MaMuJoCo, `DiscreteTargets` like envs.smac.SMAX.
 """
