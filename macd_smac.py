@@ -69,7 +69,7 @@ class Args:
     many env steps (0: never)"""
 
     eval_episodes: int = 32
-    """episodes per evaluation (32, as is usual on SMAC)"""
+    """battles per evaluation (32, as is usual on SMAC), with sampled actions and then as many with greedy ones"""
     win_rate_window: int = 32
     """training win rate over the last this many episodes"""
     reward_scale: float | None = None
@@ -557,14 +557,15 @@ class Critic(nn.Module):
 #   Eq. 9 from each x_t, branch 0 first action a_t, branch i+1 first action {d, a_-i,t}:
 #   x_t --first--> x'_{t+1} --pi--> ... x'_{t+Hc};  Q = sum_k gamma^k c' r'_{t+k+1} + gamma^Hc c' V(x'_{t+Hc})
 @torch.inference_mode()
-def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int, avail):
+def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int, start_avail):
     """Roll the current joint policy H steps from start states h, z (B, N, .), each action masked by the available
-    actions: the real ones `avail` (B, N, A) at the replayed start states, then the imagined ones (WorldModel.avail).
+    actions: the real ones `start_avail` (B, N, A) at the replayed start states, then the imagined ones
+    (WorldModel.avail).
     Returns (H+1, B, N, .) states, (H, B, N, .) actions, their masks and log-probs, and (H, B) predicted rewards
     r_{t+1} and continuations."""
     hs, zs, acts, us, logps, rewards, conts, avails = [h], [z], [], [], [], [], [], []
     for k in range(horizon):
-        avail = avail if k == 0 else wm.avail(h, z)
+        avail = start_avail if k == 0 else wm.avail(h, z)
         a, u, logp = actor.sample(torch.cat([h, z], -1), avail)
         h, z = wm.img_step(h, z, a)
         r, c = wm.reward_cont(h, z)
