@@ -59,7 +59,7 @@ class Grid:
     cpus_per_run: float = 2.0
     """Ray CPUs per run (also its torch / OpenMP threads)"""
     gpus_per_run: float = 0.0
-    """Ray GPUs per run (fractions share a GPU); > 0 adds --cuda"""
+    """Ray GPUs per run (fractions share a GPU); > 0 adds --cuda, 0 --no-cuda"""
     max_concurrent: int = 1
     """runs at the same time at most"""
     retries: int = 1
@@ -119,8 +119,7 @@ def plan(g: Grid) -> list[dict]:
         # on a cluster the workers run the copy of this folder that Ray ships to them, with their own python
         command = [sys.executable if g.address is None else "python", g.script + ".py", *shlex.split(g.extra),
                    *envs[env_id], *flags, "--seed", str(seed), "--exp-name", tag, "--runs-dir", folder, "--save-model"]
-        if g.gpus_per_run > 0:
-            command.append("--cuda")
+        command.append("--cuda" if g.gpus_per_run > 0 else "--no-cuda")  # a run uses a GPU only if Ray gave it one
         runs.append({"env": env_id, "variant": tag, "seed": seed, "folder": folder, "command": command,
                      "cwd": ROOT if g.address is None else None})
     return runs

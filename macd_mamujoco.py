@@ -33,8 +33,8 @@ class Args:
     """seed of Python, numpy, torch and the environment"""
     torch_deterministic: bool = True
     """use torch's deterministic algorithms"""
-    cuda: bool = False
-    """train on a CUDA GPU (CPU by default)"""
+    cuda: bool = True
+    """train on the GPU when torch sees one (CleanRL's convention); --no-cuda: on the CPU"""
     track: bool = False
     """log to Weights & Biases (wandb is imported only then; WANDB_MODE=offline works without network)"""
     wandb_project_name: str = "macd"
@@ -230,8 +230,6 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--seq-len {args.seq_len} exceeds --buffer-size {args.buffer_size}")
     if not 0.0 <= args.gae_lambda <= 1.0 or not 0.0 < args.gamma <= 1.0:
         raise ValueError("--gamma must be in (0, 1] and --gae-lambda in [0, 1]")
-    if args.cuda and not torch.cuda.is_available():
-        raise ValueError("--cuda given but torch sees no CUDA device; drop --cuda to train on the CPU")
     if args.eval_only and not args.resume:
         raise ValueError("--eval-only evaluates a saved run: give it --resume runs/<run_name>")
 
@@ -719,6 +717,7 @@ class Learner:
         self.ent_coef = args.ent_coef
         self.nonfinite = {"model": 0, "actor": 0, "critic": 0}  # skipped updates: in all, and in a row
         self.nonfinite_in_a_row = dict(self.nonfinite)
+        self.phase = lambda text: None  # told what runs before every update (Progress.phase, which may raise Stopped)
         self.default_action = 0.0  # d of Eq. 9: the zero vector (Sec. 3.2)
         self.coma_width = args.coma_samples  # P: alternatives a'_i per agent in Eq. 2
 
@@ -757,7 +756,8 @@ class Learner:
     def train_model(self, replay: Replay, rng):
         """Algorithm 1 lines 6-10."""
         args, logs = self.args, []
-        for _ in range(args.model_epochs):
+        for k in range(args.model_epochs):
+            self.phase(f"model update {k + 1}/{args.model_epochs}")
             batch = replay.sample(rng, args.model_batch_size, args.seq_len, self.device)
             total, losses = self.wm.loss(batch, args)
             self.step("model", self.wm_opt, self.wm.parameters(), total)
@@ -779,7 +779,7 @@ class Learner:
         out = {k: traj[k][:H].flatten(0, 1) for k in ("h", "z", "a", "u", "logp", "target", "weight")}
         return {k: (v.float() if v.is_floating_point() else v).clone() for k, v in out.items()}  # fp32 for the updates
 
-    def advantages(self, d):
+    def advantages(self, d, stage: str = "credit"):
         """Algorithm 1 line 17: the --credit rule's advantages (H*B, N) for every imagined state with the up-to-date
         policy, as batched branch rollouts of at most cf_batch_size; also returns the number of branch rollouts."""
         args, N = self.args, d["a"].shape[1]
@@ -794,8 +794,9 @@ class Learner:
                 N, args.shapley_exact_max, args.shapley_samples)
             coalitions = [t.to(self.device) for t in coalitions]
             branches = len(coalitions[0])
-        out = []
-        for h, z, a in zip(*(d[k].split(max(1, args.cf_batch_size // branches)) for k in ("h", "z", "a"))):
+        out, chunk = [], max(1, args.cf_batch_size // branches)
+        for k, (h, z, a) in enumerate(zip(*(d[key].split(chunk) for key in ("h", "z", "a")))):
+            self.phase(f"{stage}, chunk {k + 1}/{math.ceil(len(d['a']) / chunk)}")
             if coalitions is None:  # Eq. 2
                 alternatives, weight = coma_alternatives(self.actor, torch.cat([h, z], -1), self.coma_width)
                 first, plus, minus = coma_actions(a, alternatives)
@@ -825,21 +826,25 @@ class Learner:
 
     def train_policy(self, replay: Replay, rng, times: dict):
         """Algorithm 1 lines 12-21."""
-        logs, rollouts = [], 0
-        for _ in range(self.args.imag_epochs):
+        args, logs, rollouts = self.args, [], 0
+        for epoch in range(args.imag_epochs):
+            self.phase(f"imagination {epoch + 1}/{args.imag_epochs}")
             with timed(times, "imagination"):
                 d = self.imagination_batch(replay, rng)
-            for _ in range(self.args.ppo_epochs):
+            for ppo_epoch in range(args.ppo_epochs):
+                stage = f"imagination {epoch + 1}/{args.imag_epochs}, PPO epoch {ppo_epoch + 1}/{args.ppo_epochs}"
                 with timed(times, "counterfactual"):
-                    adv, n = self.advantages(d)
+                    adv, n = self.advantages(d, f"{stage}: credit")
                 rollouts += n
                 logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
                             | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
                             | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item()})
-                adv, scale = normalize_advantages(adv, d["target"], self.args.adv_norm, self.args.adv_eps)
+                adv, scale = normalize_advantages(adv, d["target"], args.adv_norm, args.adv_eps)
                 logs[-1]["charts/adv_scale"] = scale
                 with timed(times, "ppo"):
-                    for mb in torch.randperm(len(adv), device=self.device).split(self.args.ppo_minibatch_size):
+                    minibatches = torch.randperm(len(adv), device=self.device).split(args.ppo_minibatch_size)
+                    for k, mb in enumerate(minibatches):
+                        self.phase(f"{stage}: PPO update {k + 1}/{len(minibatches)}")
                         logs.append(self.ppo_update(d, adv, mb))
         counts = {f"{k}/nonfinite_updates": n for k, n in self.nonfinite.items()}
         return logs + [{"credit/branch_rollouts": rollouts} | counts]
@@ -881,11 +886,15 @@ def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_ste
     return {k: np.asarray(v, np.float32) for k, v in ep.items()} | {"reference": env.reference_returns()}
 
 
-def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: str | None = None):
+def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: str | None = None,
+             phase=lambda text: None):
     """Mean team return of the greedy joint policy over `episodes` episodes of a separate environment, and where
     the task knows its answers, the normalised return (0 = random actions, 1 = optimum); with `video`, the first
-    episode is recorded there."""
-    eps = [run_episode(env, wm, actor, device, True, video=video if e == 0 else None) for e in range(episodes)]
+    episode is recorded there. `phase` is told of every episode (Progress.phase)."""
+    eps = []
+    for e in range(episodes):
+        phase(f"evaluation episode {e + 1}/{episodes}")
+        eps.append(run_episode(env, wm, actor, device, True, video=video if e == 0 else None))
     returns = [ep["reward"].sum() for ep in eps]
     out = {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_return_std": float(np.std(returns)),
            "eval/episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
@@ -961,6 +970,88 @@ def mean_logs(logs):
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# The progress display, and stopping: a first SIGINT or SIGTERM stops the run between two updates
+# ---------------------------------------------------------------------------------------------------------------
+class Stopped(Exception):
+    """Raised by Progress.phase between two updates once a first SIGINT or SIGTERM asked the run to stop."""
+
+
+def work_left(args: Args, global_step: int, episode_length: float):
+    """Env steps, training iterations and evaluations still to come after global_step, an episode end: training
+    at episode ends from --learning-starts on (every --train-every steps, or every episode) but not after the
+    last one, evaluation at the first episode end after each multiple of --eval-interval."""
+    total, start = args.total_timesteps, max(global_step, args.learning_starts - 1)  # trains at multiples in (start, total)
+    if args.train_every:
+        iterations = (total - 1) // args.train_every - start // args.train_every
+    else:
+        iterations = math.ceil((total - start) / episode_length) - 1
+    evals = total // args.eval_interval - global_step // args.eval_interval if args.eval_interval else 0
+    return total - global_step, max(0, iterations), max(0, evals)
+
+
+class Progress:
+    """The env-step bar with, beside it, the phase that runs (model update 37/100, ...) and an ETA that counts the
+    measured seconds per env step, per training iteration and per evaluation. It owns SIGINT and SIGTERM: after a
+    first one, `stop` is set and phase() raises Stopped; a second leaves at once (the checkpoint on disk is intact,
+    since checkpoints are written atomically)."""
+
+    def __init__(self, args: Args, global_step: int):
+        from tqdm import tqdm
+
+        self.args, self.stop, self.fields, self.shown = args, [], {}, 0.0
+        self.bar = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True,
+                        mininterval=1.0, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")
+        self.start, self.start_step = time.perf_counter(), global_step
+        self.seconds = {"train": [0.0, 0], "eval": [0.0, 0]}  # this launch: seconds in all, and how many
+        signal.signal(signal.SIGINT, self.on_signal)
+        signal.signal(signal.SIGTERM, self.on_signal)
+
+    def on_signal(self, signum, frame):
+        if self.stop:
+            os._exit(128 + signum)
+        self.stop.append(signum)
+        keep = ", with the checkpoint of the last episode end," if self.args.save_model else ""
+        self.bar.write(f"{signal.Signals(signum).name}: stopping at the next update{keep} (once more to stop at "
+                       "once, without a checkpoint)", file=sys.stderr)
+
+    @contextmanager
+    def timed(self, kind: str):
+        """Times a training iteration ("train") or an evaluation ("eval") for the ETA."""
+        t0 = time.perf_counter()
+        yield
+        self.seconds[kind][0] += time.perf_counter() - t0
+        self.seconds[kind][1] += 1
+        self.show("")
+
+    def eta(self, global_step: int, episode_length: float):
+        """Seconds left, and whether that is a lower bound (no training iteration timed yet in this launch)."""
+        steps, iterations, evals = work_left(self.args, global_step, episode_length)
+        (train_s, trained), (eval_s, evaluated) = self.seconds["train"], self.seconds["eval"]
+        env_steps = max(1, global_step - self.start_step)
+        per_step = (time.perf_counter() - self.start - train_s - eval_s) / env_steps
+        seconds = steps * per_step + iterations * train_s / max(1, trained) + evals * eval_s / max(1, evaluated)
+        return seconds, iterations > 0 and not trained
+
+    def episode(self, global_step: int, episode_length: float, **fields):
+        """After an episode: its figures and the ETA beside the bar."""
+        seconds, lower_bound = self.eta(global_step, episode_length)
+        self.fields = fields | {"eta": self.bar.format_interval(seconds) + (" + training" if lower_bound else "")}
+        self.show("")
+
+    def phase(self, text: str):
+        """Show what runs now (at most twice a second); raise Stopped once a stop was asked for."""
+        if self.stop:
+            raise Stopped
+        if time.perf_counter() - self.shown > 0.5:
+            self.show(text)
+
+    def show(self, text: str):
+        self.shown = time.perf_counter()
+        parts = [f"{k} {v}" for k, v in self.fields.items()] + ([text] if text else [])
+        self.bar.set_postfix_str(", ".join(parts))
+
+
+# ---------------------------------------------------------------------------------------------------------------
 # Checkpoints: plain data only (tensors, numbers, strings), read with torch.load(weights_only=True), written atomically
 # ---------------------------------------------------------------------------------------------------------------
 MUST_MATCH = ["scenario", "agent_conf", "agent_obsk", "world_model", "hidden_dim", "deter_dim", "stoch_groups",
@@ -984,7 +1075,7 @@ def set_rng_states(states: dict, rng, envs):
     np.random.set_state(np_state | {"state": np_state["state"] | {"key": key}})
     rng.bit_generator.state = states["rng"]
     torch.set_rng_state(states["torch"])
-    if states["cuda"]:
+    if states["cuda"] and torch.cuda.is_available():  # a run resumed on another machine keeps its CPU streams
         torch.cuda.set_rng_state_all(states["cuda"])
     for env, state in zip(envs, states["envs"]):
         env.set_rng_state(state)
@@ -1023,7 +1114,7 @@ def saved_args(run_dir: str) -> Args:
     """The settings of the run in run_dir (its args.json), as the defaults of a resumed run."""
     try:
         with open(os.path.join(run_dir, "args.json")) as f:
-            return Args(**json.load(f))
+            return Args(**{k: v for k, v in json.load(f).items() if k != "device"})
     except (OSError, ValueError, TypeError) as e:
         raise ValueError(f"--resume {run_dir}: no readable args.json of this script there "
                          f"({type(e).__name__})") from None
@@ -1063,7 +1154,7 @@ if __name__ == "__main__":
     rng = np.random.default_rng(args.seed)
     env.reset(seed=args.seed)  # seeds the generators of reset() and of the action spaces
     eval_env.reset(seed=args.seed + 10_000)
-    device = torch.device("cuda" if args.cuda else "cpu")
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
 
     learner = Learner(args, env, device)
     wm, actor = learner.wm, learner.actor
@@ -1106,7 +1197,8 @@ if __name__ == "__main__":
         eval_env.close()
         sys.exit(0)
 
-    write_json(os.path.join(run_dir, "args.json"), asdict(args))
+    print(f"device: {device}")
+    write_json(os.path.join(run_dir, "args.json"), asdict(args) | {"device": str(device)})  # the device in use
     if args.track:
         import wandb
 
@@ -1120,87 +1212,95 @@ if __name__ == "__main__":
         if args.track:
             wandb.log(metrics, step=global_step)
 
-    def boundary():
+    def boundary(before_episode_end_work: bool = False):
         """The run at an episode end, before the next reset: all that is needed to redo what follows exactly (the
-        networks do not change within an episode)."""
-        return {"rng": rng_states(rng, [env, eval_env]), "replay": (replay.pos, replay.size),
-                "counters": copy.deepcopy(counters)}
+        networks do not change within an episode). With before_episode_end_work, taken before that episode end's
+        training and evaluation, with a copy of the networks they change: a run stopped during them redoes them."""
+        at = {"rng": rng_states(rng, [env, eval_env]), "replay": (replay.pos, replay.size),
+              "counters": copy.deepcopy(counters), "episode_end_work": before_episode_end_work}
+        if before_episode_end_work:
+            at["learner"] = copy.deepcopy(learner.state_dict())
+        return at
 
     def save(at):
-        save_checkpoint(run_dir, {"args": asdict(args), "learner": learner.state_dict(), "rng": at["rng"],
-                                  "replay": replay.state_dict(*at["replay"]), "counters": at["counters"]})
+        save_checkpoint(run_dir, {"args": asdict(args), "learner": at.get("learner") or learner.state_dict(),
+                                  "rng": at["rng"], "replay": replay.state_dict(*at["replay"]),
+                                  "counters": at["counters"], "episode_end_work": at["episode_end_work"]})
 
     def close():
-        progress.close()
+        progress.bar.close()
         env.close()
         eval_env.close()
         metrics_file.close()
         if args.track:
             wandb.finish()
 
-    from tqdm import tqdm
-
-    stop = []  # the signal that asked the run to stop
-
-    def on_signal(signum, frame):
-        if stop:  # a second signal: leave at once; the last checkpoint on disk is intact (atomic writes)
-            os._exit(128 + signum)
-        stop.append(signum)
-        tqdm.write(f"{signal.Signals(signum).name}: stopping after the current step"
-                   f"{', with a checkpoint' if args.save_model else ''} (once more to stop at once, without one)")
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-
     global_step = counters["global_step"]
-    progress = tqdm(total=args.total_timesteps, initial=global_step, unit="step", dynamic_ncols=True, mininterval=1.0)
-    start_time, start_step = time.time(), global_step
+    progress = Progress(args, global_step)  # from here on, SIGINT and SIGTERM stop the run (Progress.on_signal)
+    learner.phase = progress.phase
     at_boundary = boundary()
     saved = at_boundary if checkpoint else None  # what checkpoint.pt holds
-    while global_step < args.total_timesteps and not stop:
-        obs, state = env.reset()  # Algorithm 1, line 2: an episode in the real environment
-        prev_act = np.zeros((env.n_agents, env.act_dim), np.float32)
-        replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0)
-        h, z = wm.initial(1, device)
-        first, done, ep_return, ep_len = 1.0, False, 0.0, 0
-        while not done and global_step < args.total_timesteps and not stop:
-            global_step += 1
-            h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first)
-            if global_step <= args.learning_starts:
-                action = rng.uniform(env.act_low, env.act_high).astype(np.float32) * env.act_mask
-            obs, state, reward, terminated, truncated = env.step(action)
-            ep_return, ep_len, prev_act, first = ep_return + reward, ep_len + 1, action, 0.0
-            done = terminated or truncated
-            replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated), first=0.0)
-            progress.update(1)
-        if not done:  # ended or stopped inside an episode: a resumed run redoes it from the last episode end
-            break
-        sps = (global_step - start_step) / (time.time() - start_time)
-        progress.set_postfix(ret=f"{ep_return:.1f}", sps=f"{sps:.0f}")
-        log(global_step, {"charts/episodic_return": ep_return, "charts/episodic_length": ep_len, "charts/SPS": sps})
-        counters["global_step"] = global_step
+    redo_episode_end = bool(checkpoint and checkpoint.get("episode_end_work"))  # stopped during its training
+    while not progress.stop:
+        if not redo_episode_end:
+            if global_step >= args.total_timesteps:
+                break
+            obs, state = env.reset()  # Algorithm 1, line 2: an episode in the real environment
+            prev_act = np.zeros((env.n_agents, env.act_dim), np.float32)
+            replay.add(obs=obs, state=state, prev_act=prev_act, reward=0.0, cont=1.0, first=1.0)
+            h, z = wm.initial(1, device)
+            first, done, ep_return, ep_len = 1.0, False, 0.0, 0
+            while not done and global_step < args.total_timesteps and not progress.stop:
+                global_step += 1
+                h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first)
+                if global_step <= args.learning_starts:
+                    action = rng.uniform(env.act_low, env.act_high).astype(np.float32) * env.act_mask
+                obs, state, reward, terminated, truncated = env.step(action)
+                ep_return, ep_len, prev_act, first = ep_return + reward, ep_len + 1, action, 0.0
+                done = terminated or truncated
+                replay.add(obs=obs, state=state, prev_act=action, reward=reward, cont=float(not terminated),
+                           first=0.0)
+                progress.bar.update(1)
+            if not done:  # ended or stopped inside an episode: a resumed run redoes it from the last episode end
+                break
+            sps = (global_step - progress.start_step) / (time.perf_counter() - progress.start)
+            log(global_step, {"charts/episodic_return": ep_return, "charts/episodic_length": ep_len,
+                              "charts/SPS": sps})
+            counters["global_step"] = global_step
+            progress.episode(global_step, ep_len, ret=f"{ep_return:.1f}", sps=f"{sps:.0f}")
         # Algorithm 1: learn after every episode (not after the last one), or after every --train-every env steps
-        every = args.train_every
-        learn = not every or global_step // every > counters["last_train"] // every
-        if learn and args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len:
-            counters["last_train"] = global_step
-            times = {}
-            try:
-                with timed(times, "model"):
-                    model_logs = learner.train_model(replay, rng)
-                policy_logs = learner.train_policy(replay, rng, times)
-            except FloatingPointError as e:  # --max-nonfinite in a row: stop rather than train on garbage
-                save(boundary())
-                close()
-                sys.exit(f"error: stopped at env step {global_step}: {e}; checkpoint written to {run_dir}")
-            log(global_step, mean_logs(model_logs) | mean_logs(policy_logs)
-                | {f"time/{k}_s": v for k, v in times.items()} | {"charts/ent_coef": learner.ent_coef})
-        if args.eval_interval and global_step // args.eval_interval > counters["last_eval"] // args.eval_interval:
-            counters["last_eval"] = global_step
-            video = video_path(f"eval_{global_step}") if args.capture_video else None
-            log(global_step, evaluate(eval_env, wm, actor, args.eval_episodes, device, video))
-            if video and args.track:
-                wandb.log({"eval/video": wandb.Video(glob.glob(video + ".*")[0])}, step=global_step)
+        every, redo_episode_end, work_logs, video = args.train_every, False, [], None
+        learn = ((not every or global_step // every > counters["last_train"] // every)
+                 and args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len)
+        interval = args.eval_interval
+        evaluation = interval and global_step // interval > counters["last_eval"] // interval
+        before = boundary(before_episode_end_work=True) if args.save_model and (learn or evaluation) else None
+        try:  # the episode end's work; its logs are written once all of it is done
+            if learn:
+                counters["last_train"] = global_step
+                times = {}
+                with progress.timed("train"):
+                    with timed(times, "model"):
+                        model_logs = learner.train_model(replay, rng)
+                    policy_logs = learner.train_policy(replay, rng, times)
+                work_logs.append(mean_logs(model_logs) | mean_logs(policy_logs)
+                                 | {f"time/{k}_s": v for k, v in times.items()} | {"charts/ent_coef": learner.ent_coef})
+            if evaluation:
+                counters["last_eval"] = global_step
+                video = video_path(f"eval_{global_step}") if args.capture_video else None
+                with progress.timed("eval"):
+                    work_logs.append(evaluate(eval_env, wm, actor, args.eval_episodes, device, video, progress.phase))
+        except Stopped:  # the checkpoint (with --save-model) is the episode end before this work, which is redone
+            at_boundary = before
+            break
+        except FloatingPointError as e:  # --max-nonfinite in a row: stop rather than train on garbage
+            save(boundary())
+            close()
+            sys.exit(f"error: stopped at env step {global_step}: {e}; checkpoint written to {run_dir}")
+        for metrics in work_logs:
+            log(global_step, metrics)
+        if video and args.track:
+            wandb.log({"eval/video": wandb.Video(glob.glob(video + ".*")[0])}, step=global_step)
         interval = args.checkpoint_interval
         due = args.save_model and (global_step == args.total_timesteps
                                    or interval and global_step // interval > counters["last_checkpoint"] // interval)
@@ -1212,8 +1312,8 @@ if __name__ == "__main__":
             saved = at_boundary
     if args.save_model and at_boundary is not saved:  # at the end, or when stopped: the last episode end
         save(at_boundary)
-    if args.state_error_episodes and not stop:
+    if args.state_error_episodes and not progress.stop:
         write_state_error(run_dir, *state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
     close()
-    if stop:
-        sys.exit(128 + stop[0])  # 130 for SIGINT, 143 for SIGTERM
+    if progress.stop:
+        sys.exit(128 + progress.stop[0])  # 130 for SIGINT, 143 for SIGTERM

@@ -65,7 +65,7 @@ if __name__ == "__main__":
     else:
         env = macd.make_env(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
     replay, collect_sps = fill_replay(macd, args, env, rng)
-    learner = macd.Learner(args, env, torch.device("cuda" if args.cuda else "cpu"))
+    learner = macd.Learner(args, env, torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu"))
     times = {}
     with macd.timed(times, "model"):
         learner.train_model(replay, rng)

@@ -24,6 +24,7 @@ from macd_mamujoco import (  # noqa: E402
     shapley_coalitions, symexp, symlog, write_state_error,
 )
 from plot import read_run  # noqa: E402
+from test_progress import sigterm_during_training  # noqa: E402
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
 TINY_FLAGS = ["--total-timesteps", "240", "--eval-interval", "120", "--eval-episodes", "1", "--max-episode-steps", "80", "--learning-starts", "80", "--model-epochs", "2",
@@ -454,8 +455,6 @@ def test_smoke_run_of_each_ablation(tmp_path, extra, branches):
     (["--scenario", "Targets", "--agent-conf", "4"], "--agent-conf '4' is not NxA or NxA+L"),
     (["--scenario", "Targets", "--capture-video"], "Targets draws no video"),
     (["--adv-eps", "-1"], "--adv-eps must be >= 0"),
-    pytest.param(["--cuda"], "--cuda given but torch sees no CUDA device",
-                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
 ])
 def test_bad_input_is_one_line_and_leaves_no_run_dir(tmp_path, flags, message):
     out = run_script(tmp_path, *flags)
@@ -477,32 +476,25 @@ def start_script(tmp_path, *flags):
                             text=True)
 
 
-def sigterm_after_first_episode(proc, runs):
-    """SIGTERM as soon as the run has logged its first episode (while it trains or runs its second one)."""
-    while not any(os.path.getsize(f) for f in glob.glob(str(runs / "*" / "metrics.jsonl"))):
-        assert proc.poll() is None, proc.communicate()[1][-2000:]
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGTERM)
-    return proc.communicate(timeout=600)
-
-
-def test_same_seed_same_metrics_and_sigterm_then_resume_reproduces_the_run(tmp_path):
-    flags = [*TINY_FLAGS, "--save-model", "--checkpoint-interval", "0"]
-    for name in ("a", "b"):  # two runs with the same seed
-        assert run_script(tmp_path / name, *flags).returncode == 0
-    (a,), (b,) = ((tmp_path / n / "runs").iterdir() for n in ("a", "b"))
-    assert metrics(a) == metrics(b) and len(metrics(a)) == 7  # 3 episodes, 2 training iterations, 2 evaluations
-    # a run stopped by SIGTERM: exit 143, a checkpoint of plain data, the metrics so far kept
+def test_sigterm_mid_iteration_stops_at_once_and_resume_reproduces_the_run(tmp_path):
+    """SIGTERM during a training iteration (100 model updates): the run stops before the next update with the
+    checkpoint of the episode end before that iteration, and the resumed run redoes the iteration with the same
+    random numbers: its metrics are the uninterrupted run's."""
+    flags = [*TINY_FLAGS, "--model-epochs", "100", "--save-model", "--checkpoint-interval", "0"]
+    assert run_script(tmp_path / "a", *flags).returncode == 0
+    (a,) = (tmp_path / "a" / "runs").iterdir()
+    assert len(metrics(a)) == 7  # 3 episodes, 2 training iterations, 2 evaluations
+    assert json.loads((a / "args.json").read_text())["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
     proc = start_script(tmp_path / "c", *flags)
-    _, err = sigterm_after_first_episode(proc, tmp_path / "c" / "runs")
-    assert proc.returncode == 143, err[-2000:]
+    _, err = sigterm_during_training(proc)
+    assert proc.returncode == 143 and "SIGTERM: stopping at the next update" in err, err[-2000:]
     (c,) = (tmp_path / "c" / "runs").iterdir()
     checkpoint = torch.load(c / "checkpoint.pt", weights_only=True)
     assert {"args", "learner", "replay", "rng", "counters"} <= checkpoint.keys()
     assert {"wm", "actor", "critic", "slow_critic", "wm_opt", "actor_opt", "critic_opt"} <= checkpoint["learner"].keys()
+    assert checkpoint["episode_end_work"] and checkpoint["counters"]["global_step"] == 80  # before the 1st iteration
     kept = metrics(c)
-    assert 1 <= len(kept) < 7 and kept == metrics(a)[:len(kept)]
-    # resumed: the same run directory, metrics appended, identical to the uninterrupted run
+    assert kept == metrics(a)[:1]  # the first episode; nothing of the interrupted iteration
     out = subprocess.run([sys.executable, os.path.join(ROOT, "macd_mamujoco.py"), "--resume", str(c)],
                          capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]

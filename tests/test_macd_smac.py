@@ -23,6 +23,7 @@ from macd_smac import (  # noqa: E402
     Args, Learner, coalition_actions, coma_actions, coma_alternatives, counterfactual_q, credit_advantage, imagine,
     macd_coalitions, policy_step, shapley_coalitions,
 )
+from test_progress import sigterm_during_training  # noqa: E402
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
 TINY_FLAGS = ["--map-name", "3m", "--total-timesteps", "200", "--learning-starts", "60", "--model-epochs", "2",
@@ -437,21 +438,21 @@ def metrics(run_dir):
     return [{k: v for k, v in r.items() if not k.startswith("time/") and k != "charts/SPS"} for r in rows]
 
 
-def test_same_seed_same_metrics_after_sigterm_and_resume_then_eval_video(tmp_path):
-    """Two runs of the same seed, the second stopped by SIGTERM after its first battle and resumed: identical
-    metrics (JAX keys, torch, numpy and the win-rate window all restored). Then --eval-only records a gif."""
-    flags = [*TINY_FLAGS, "--save-model"]
+def test_sigterm_mid_iteration_then_resume_reproduces_the_run_then_eval_video(tmp_path):
+    """A run stopped by SIGTERM during a training iteration (100 model updates) stops before the next update with
+    the checkpoint of the battle end before it; resumed, it redoes that iteration and its metrics are those of an
+    uninterrupted run of the same seed (JAX keys, torch, numpy and the win-rate window all restored). Then
+    --eval-only records a gif."""
+    flags = [*TINY_FLAGS, "--model-epochs", "100", "--save-model"]
     assert run_script(tmp_path / "a", *flags).returncode == 0
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "macd_smac.py"), "--runs-dir",
-                             str(tmp_path / "b" / "runs"), *flags], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    while not any(os.path.getsize(f) for f in glob.glob(str(tmp_path / "b" / "runs" / "*" / "metrics.jsonl"))):
-        assert proc.poll() is None, proc.communicate()[1][-2000:]
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=600)
-    assert proc.returncode == 143
+                             str(tmp_path / "b" / "runs"), *flags], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    _, err = sigterm_during_training(proc)
+    assert proc.returncode == 143, err[-2000:]
     (a,), (b,) = ((tmp_path / n / "runs").iterdir() for n in ("a", "b"))
-    assert len(metrics(b)) < len(metrics(a))
+    assert torch.load(b / "checkpoint.pt", weights_only=True)["episode_end_work"]
+    assert len(metrics(b)) < len(metrics(a)) and metrics(b) == metrics(a)[:len(metrics(b))]
     script = [sys.executable, os.path.join(ROOT, "macd_smac.py"), "--resume", str(b)]
     out = subprocess.run(script, capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
