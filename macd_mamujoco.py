@@ -1,4 +1,4 @@
-# MACD (Chai et al., AAMAS 2024) for continuous actions on Multi-Agent MuJoCo; README.md, section "macd_mamujoco.py".
+# MACD (Chai et al., AAMAS 2024) for continuous actions on Multi-Agent MuJoCo; paper to code: docs/method.md.
 import copy
 import glob
 import json
@@ -99,7 +99,7 @@ class Args:
     """imagined states per PPO minibatch (authors' code)"""
     cf_batch_size: int = 1536
     """branch rollouts per batched counterfactual rollout (start states x branches per start state); bounds memory
-    only (1536 = 512 HalfCheetah 2x3 start states x 3 branches, 2x faster here than 4800, README Measurements)"""
+    only (1536 = 512 HalfCheetah 2x3 start states x 3 branches, 2x faster here than 4800, docs/performance.md)"""
     cf_horizon: int = 8
     """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best). 0 = critic only: A_i = V(x'_1) - V(x'_1 with d
     for agent i) after one imagined transition, no reward term"""
@@ -156,12 +156,12 @@ class Args:
     counterfactual learner (its config's 0.9995 is never applied there, REFERENCE.md section 2)"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """bf16: imagination and counterfactual rollouts (no gradients) autocast to bfloat16, 1.3x faster with AMX here;
-    heads, latent and action distributions, and every update stay fp32 (README, Performance)"""
+    heads, latent and action distributions, and every update stay fp32 (docs/performance.md)"""
     adv_norm: Literal["std", "agent-std", "return-range"] = "std"
     """what Eq. 12 sees of the advantages (paper silent): "std": (A - mean A) / (std A + adv_eps) over the batch
     and all agents, as the authors' counterfactual learners; "agent-std": centred per agent instead, so that an
     agent without effect keeps exactly 0; "return-range": A / max(1, P95 - P5 of the Eq. 8 targets), DreamerV3's
-    scale, not centred (README, Measurements)"""
+    scale, not centred (docs/results.md, short runs)"""
     adv_eps: float = 0.01
     """added to the std by "std" and "agent-std", so that noise-sized advantages stay small (authors' code: 1e-4;
     0.01 scored 0.95 and 0.85 against 0.73 and 0.66 on the discrete known-answer task, docs/known_answer.md)"""
@@ -980,7 +980,7 @@ def work_left(args: Args, global_step: int, episode_length: float):
     """Env steps, training iterations and evaluations still to come after global_step, an episode end: training
     at episode ends from --learning-starts on (every --train-every steps, or every episode) but not after the
     last one, evaluation at the first episode end after each multiple of --eval-interval."""
-    total, start = args.total_timesteps, max(global_step, args.learning_starts - 1)  # trains at multiples in (start, total)
+    total, start = args.total_timesteps, max(global_step, args.learning_starts - 1)  # multiples in (start, total)
     if args.train_every:
         iterations = (total - 1) // args.train_every - start // args.train_every
     else:

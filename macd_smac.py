@@ -1,4 +1,4 @@
-# MACD (Chai et al., AAMAS 2024) for discrete actions on SMAC maps (SMAX or StarCraft II); README.md, "macd_smac.py".
+# MACD (Chai et al., AAMAS 2024) for discrete actions on SMAC maps (SMAX or StarCraft II); paper to code: docs/method.md.
 import copy
 import glob
 import json
@@ -76,7 +76,7 @@ class Args:
     """multiplies the team reward stored for learning (logged returns stay the environment's); default 10 on smax,
     1 on sc2 and targets. A SMAX battle's reward tops at 2 (damage 1, win 1), SMAC's at 20 (its reward_scale_rate),
     the scale the authors' settings were tuned on; at x10 the reward head explained 37-52 % of SMAX 2s3z's reward
-    variance against 2-23 % at x1, and one seed of three won (README, Results: experiment 3)"""
+    variance against 2-23 % at x1, and one seed of three won (docs/results.md, experiment 3)"""
     default_action: Literal["zero", "noop"] = "zero"
     """d of Eq. 9: the zero vector (Sec. 3.2) or the one-hot of the map's stop / no-op action"""
 
@@ -106,7 +106,7 @@ class Args:
     """imagined states per PPO minibatch (authors' continuous config; their SMAC config gives none)"""
     cf_batch_size: int = 1536
     """branch rollouts per batched counterfactual rollout (start states x branches per start state); bounds memory
-    only (1536 = 512 HalfCheetah 2x3 start states x 3 branches, 2x faster here than 4800, README Measurements)"""
+    only (1536 = 512 HalfCheetah 2x3 start states x 3 branches, 2x faster here than 4800, docs/performance.md)"""
     cf_horizon: int = 8
     """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best; the authors' SMAC code uses 1).
     0 = critic only: A_i = V(x'_1) - V(x'_1 with d
@@ -161,12 +161,12 @@ class Args:
     """entropy bonus multiplied by this after every actor update (the authors' SMAC learner applies it)"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """bf16: imagination and counterfactual rollouts (no gradients) autocast to bfloat16, 1.3x faster with AMX here;
-    heads, latent and action distributions, and every update stay fp32 (README, Performance)"""
+    heads, latent and action distributions, and every update stay fp32 (docs/performance.md)"""
     adv_norm: Literal["std", "agent-std", "return-range"] = "std"
     """what Eq. 12 sees of the advantages (paper silent): "std": (A - mean A) / (std A + adv_eps) over the batch
     and all agents, as the authors' counterfactual learners; "agent-std": centred per agent instead, so that an
     agent without effect keeps exactly 0; "return-range": A / max(1, P95 - P5 of the Eq. 8 targets), DreamerV3's
-    scale, not centred (README, Measurements)"""
+    scale, not centred (docs/results.md, short runs)"""
     adv_eps: float = 0.01
     """added to the std by "std" and "agent-std", so that noise-sized advantages stay small (authors' code: 1e-4;
     0.01 scored 0.95 and 0.85 against 0.73 and 0.66 on the discrete known-answer task, docs/known_answer.md)"""
@@ -455,7 +455,7 @@ class WorldModel(nn.Module):
 
     def avail(self, h, z, uniform=None):
         """Imagined available actions (..., N, A): each action a Bernoulli sample of the predicted probability, as
-        MAMBA (REFERENCE.md section 2; a 0.5 threshold blocked nearly every attack of SMAX 2s3z, README Measurements),
+        MAMBA (REFERENCE.md section 2; a 0.5 threshold blocked nearly every attack of SMAX 2s3z, docs/method.md),
         and the likeliest one always, so that an imagined agent can always act. `uniform` (same shape) lets
         counterfactual branches share their samples."""
         logits = self.avail_head(with_agent_id(torch.cat([h, z], -1))).float()
@@ -1017,7 +1017,7 @@ def work_left(args: Args, global_step: int, episode_length: float):
     """Env steps, training iterations and evaluations still to come after global_step, an episode end: training
     at episode ends from --learning-starts on (every --train-every steps, or every episode) but not after the
     last one, evaluation at the first episode end after each multiple of --eval-interval."""
-    total, start = args.total_timesteps, max(global_step, args.learning_starts - 1)  # trains at multiples in (start, total)
+    total, start = args.total_timesteps, max(global_step, args.learning_starts - 1)  # multiples in (start, total)
     if args.train_every:
         iterations = (total - 1) // args.train_every - start // args.train_every
     else:

@@ -5,8 +5,8 @@
 The world model filters the stored battles (posterior, in chunks of --seq-len steps, as in training); on those
 model states it reports how well the reward head predicts the stored reward (which is the environment's times
 --reward-scale), and, on the agent-steps where at least one attack action was available, how likely the policy
-is to attack (sampled, and greedy) against a uniform choice among the available actions. Written for issue 7,
-experiment 3 (README, Results), where the greedy SMAX policy stopped attacking.
+is to attack (sampled, and greedy) against a uniform choice among the available actions. Written for experiment 3
+of the first round (docs/results.md), where the greedy SMAX policy stopped attacking.
 """
 import os
 import sys

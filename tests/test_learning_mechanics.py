@@ -213,7 +213,7 @@ def test_smac_imagined_availability_is_sampled_not_thresholded():
 def test_smac_attack_chances_survive_in_imagination_on_real_smax_data():
     """A world model trained briefly (150 updates) on random SMAX 3m battles: of the attacks really available one
     step after a replayed state, the imagined mask (one prior step ahead) keeps the predicted probability's share,
-    about 21 %, where a 0.5 threshold kept 0.6 % (as on 2s3z, README Measurements)."""
+    about 21 %, where a 0.5 threshold kept 0.6 % (as on 2s3z, docs/method.md)."""
     env = make_smac_env("3m", "smax", seed=0)
     torch.manual_seed(0)
     args = macd_smac.Args(**(TINY | dict(seq_len=16, model_batch_size=16, model_epochs=150, model_lr=1e-3)))

@@ -3,8 +3,8 @@
 # ~50-step battle (9 learning phases in 50k steps), 4 replayed sequences per imagination epoch, 2 x 2 imagination x
 # PPO epochs; everything else the authors' SMAC defaults. About 220 s (MACD) / 97 s (RMCO) per learning phase on one
 # thread. Evaluation: 32 greedy battles after every 5000 steps.
-# Run (and rerun to resume): python benchmark.py --grid results/issue7/table1_2s3z.yaml --results-dir results/issue7
-name: issue7_table1_2s3z
+# Run (and rerun to resume): python benchmark.py --grid results/paper_round1/table1_2s3z.yaml --results-dir results/paper_round1
+name: table1_2s3z_rsmax
 script: macd_smac
 env_ids: [2s3z]
 variants: {credit: [macd, rmco]}

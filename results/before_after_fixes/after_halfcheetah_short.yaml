@@ -1,6 +1,6 @@
 # Did the review's fixes change learning on HalfCheetah 2x3? One seed of MACD with this version's code,
-# at R20k's reduced settings (results/issue7/fig4_credit.yaml) for half its steps.
-# Run: python benchmark.py --grid results/review_fixes/after_halfcheetah_short.yaml --results-dir results/review_fixes
+# at R20k's reduced settings (results/paper_round1/fig4_credit.yaml) for half its steps.
+# Run: python benchmark.py --grid results/before_after_fixes/after_halfcheetah_short.yaml --results-dir results/before_after_fixes
 name: after_halfcheetah_short
 script: macd_mamujoco
 env_ids: [HalfCheetah/2x3]

@@ -1,6 +1,6 @@
 # Issue 7, experiment 1 (Fig. 4): MACD-DIDE at the same reduced configuration R20k as fig4_credit.yaml.
-# Run (and rerun to resume): python benchmark.py --grid results/issue7/fig4_dide.yaml --results-dir results/issue7
-name: issue7_fig4_dide
+# Run (and rerun to resume): python benchmark.py --grid results/paper_round1/fig4_dide.yaml --results-dir results/paper_round1
+name: fig4_dide_r20k
 script: macd_mamujoco
 env_ids: [HalfCheetah/2x3]
 variants: {world_model: [dide]}

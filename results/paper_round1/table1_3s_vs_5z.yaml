@@ -3,8 +3,8 @@
 # instead of after every battle, 4 replayed sequences per imagination epoch, 2 x 2 imagination x PPO epochs;
 # everything else the authors' SMAC defaults. About 131 s (MACD) / 65 s (RMCO) per learning phase on one thread.
 # Evaluation: 32 greedy battles after every 20000 steps.
-# Run (and rerun to resume): python benchmark.py --grid results/issue7/table1_3s_vs_5z.yaml --results-dir results/issue7
-name: issue7_table1_3s_vs_5z
+# Run (and rerun to resume): python benchmark.py --grid results/paper_round1/table1_3s_vs_5z.yaml --results-dir results/paper_round1
+name: table1_3s_vs_5z_rsmax
 script: macd_smac
 env_ids: [3s_vs_5z]
 variants: {credit: [macd, rmco]}
