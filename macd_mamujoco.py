@@ -94,12 +94,17 @@ class Args:
     imag_horizon: int = 15
     """imagination horizon H (Eq. 8; authors' code)"""
     ppo_epochs: int = 5
-    """PPO epochs per imagination epoch, each with freshly computed Eq. 9 advantages (Algorithm 1 line 16)"""
+    """PPO epochs per imagination epoch (Algorithm 1 line 16), each with freshly computed Eq. 9 advantages unless
+    --cf-every imag-epoch"""
     ppo_minibatch_size: int = 2000
     """imagined states per PPO minibatch (authors' code)"""
     cf_batch_size: int = 1536
     """branch rollouts per batched counterfactual rollout (start states x branches per start state); bounds memory
     only (1536 = 512 HalfCheetah 2x3 start states x 3 branches, 2x faster here than 4800, docs/performance.md)"""
+    cf_every: Literal["ppo-epoch", "imag-epoch"] = "ppo-epoch"
+    """when Eq. 9 is computed: in every PPO epoch with the up-to-date policy (Algorithm 1 line 17, and the authors'
+    MaMuJoCo learner), or once per imagination epoch before its PPO epochs (the authors' SMAC learner, REFERENCE.md
+    section 2: --ppo-epochs times fewer branch rollouts)"""
     cf_horizon: int = 8
     """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best). 0 = critic only: A_i = V(x'_1) - V(x'_1 with d
     for agent i) after one imagined transition, no reward term"""
@@ -833,14 +838,15 @@ class Learner:
                 d = self.imagination_batch(replay, rng)
             for ppo_epoch in range(args.ppo_epochs):
                 stage = f"imagination {epoch + 1}/{args.imag_epochs}, PPO epoch {ppo_epoch + 1}/{args.ppo_epochs}"
-                with timed(times, "counterfactual"):
-                    adv, n = self.advantages(d, f"{stage}: credit")
-                rollouts += n
-                logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
-                            | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
-                            | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item()})
-                adv, scale = normalize_advantages(adv, d["target"], args.adv_norm, args.adv_eps)
-                logs[-1]["charts/adv_scale"] = scale
+                if ppo_epoch == 0 or args.cf_every == "ppo-epoch":
+                    with timed(times, "counterfactual"):
+                        adv, n = self.advantages(d, f"{stage}: credit")
+                    rollouts += n
+                    logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
+                                | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
+                                | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item()})
+                    adv, scale = normalize_advantages(adv, d["target"], args.adv_norm, args.adv_eps)
+                    logs[-1]["charts/adv_scale"] = scale
                 with timed(times, "ppo"):
                     minibatches = torch.randperm(len(adv), device=self.device).split(args.ppo_minibatch_size)
                     for k, mb in enumerate(minibatches):

@@ -4,6 +4,7 @@ matrix-multiply peak, in one run.
     python benchmarks/bench_train.py                 # every case (about 15 minutes on 2 CPU cores)
     python benchmarks/bench_train.py --quick         # a smoke test of the harness, under 2 minutes
     python benchmarks/bench_train.py --precision bf16 --cases mamujoco:HalfCheetah/2x3:macd:8
+    python benchmarks/bench_train.py --cuda          # on the GPU, against the GPU's matrix-multiply peak
 
 A case is script:environment:credit:H_c (environment: scenario/agent_conf or a SMAX map). Each case runs in its own
 process (so that its peak memory is its own): it fills the replay buffer with real random-action steps, measures
@@ -19,7 +20,7 @@ import resource
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -40,10 +41,12 @@ QUICK = ["mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:8", "
 
 @dataclass
 class Bench:
-    cases: list[str] = field(default_factory=lambda: list(FULL))
-    """script:environment:credit:H_c of each case"""
+    cases: list[str] | None = None
+    """script:environment:credit:H_c of each case (default: all below, or with --quick the smoke-test cases)"""
     quick: bool = False
-    """the smoke-test cases and sizes: a few small measurements, not figures to report"""
+    """the smoke-test sizes (and cases): a few small measurements, not figures to report"""
+    cuda: bool = False
+    """measure on the GPU (the peak too); every timed phase ends with a device synchronisation"""
     precision: Literal["fp32", "bf16"] = "fp32"
     """--precision of the scripts (bf16: the rollouts without gradients autocast to bfloat16)"""
     imag_batch_size: int = 2
@@ -58,15 +61,23 @@ class Bench:
     """(internal) run this one case and print its figures as JSON"""
 
 
-def matmul_peak(dtype) -> float:
-    """GFLOP/s of a 2048^3 matrix product in this process (all of torch's threads)."""
-    a, b = torch.randn(2048, 2048, dtype=dtype), torch.randn(2048, 2048, dtype=dtype)
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def matmul_peak(dtype, device) -> float:
+    """GFLOP/s of a matrix product on the device (2048^3 on the CPU with all of torch's threads, 8192^3 on a GPU)."""
+    n, reps = (8192, 20) if device.type == "cuda" else (2048, 5)
+    a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
     for _ in range(2):
         a @ b
+    sync(device)
     t0 = time.perf_counter()
-    for _ in range(5):
+    for _ in range(reps):
         a @ b
-    return 5 * 2 * 2048 ** 3 / (time.perf_counter() - t0) / 1e9
+    sync(device)
+    return reps * 2 * n ** 3 / (time.perf_counter() - t0) / 1e9
 
 
 def flops(fn) -> float:
@@ -95,9 +106,11 @@ def measure(bench: Bench, case: str) -> dict:
     rng = np.random.default_rng(0)
     torch.manual_seed(0)
     replay, _ = fill_replay(macd, args, env, rng)
-    learner = macd.Learner(args, env, torch.device("cpu"))
+    device = torch.device("cuda" if bench.cuda else "cpu")
+    torch.backends.cuda.matmul.allow_tf32 = False  # fp32 means fp32 on a GPU too
+    learner = macd.Learner(args, env, device)
     # data collection with the policy: posterior filter + actor every step, then the environment
-    h, z = learner.wm.initial(1, torch.device("cpu"))
+    h, z = learner.wm.initial(1, device)
     obs, _, *avail = env.reset()
     prev_act, first = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0
     t0 = time.perf_counter()
@@ -111,25 +124,30 @@ def measure(bench: Bench, case: str) -> dict:
         first = 0.0
         if terminated or truncated:
             obs, _, *avail = env.reset()
-            h, z, first = *learner.wm.initial(1, torch.device("cpu")), 1.0
+            h, z, first = *learner.wm.initial(1, device), 1.0
     collect_sps = bench.collect_steps / (time.perf_counter() - t0)
 
-    batch = replay.sample(rng, args.model_batch_size, args.seq_len, "cpu")
+    batch = replay.sample(rng, args.model_batch_size, args.seq_len, device)
     model_flop = flops(lambda: learner.wm.loss(batch, args)[0].backward())
     times = {}
+    sync(device)
     with macd.timed(times, "model"):
         learner.train_model(replay, rng)
+        sync(device)
     with macd.timed(times, "imagination"):
         d = learner.imagination_batch(replay, rng)
+        sync(device)
     with macd.timed(times, "credit"):
         adv, rollouts = learner.advantages(d)
+        sync(device)
     small = {k: v[:256] for k, v in d.items()}
     learner.args = replace(args, precision="fp32")  # the same count; FlopCounterMode trips over autocast's GRU
     credit_flop = flops(lambda: learner.advantages(small)) * len(adv) / 256
     learner.args = args
     with macd.timed(times, "ppo"):
-        for mb in torch.randperm(len(adv)).split(args.ppo_minibatch_size):
+        for mb in torch.randperm(len(adv), device=device).split(args.ppo_minibatch_size):
             learner.ppo_update(d, adv / (adv.std() + 1e-8), mb)
+        sync(device)
     scale = defaults.imag_batch_size / args.imag_batch_size
     per_update = times["model"] / args.model_epochs
     iteration = {"model": defaults.model_epochs * per_update, "imagination": defaults.imag_epochs * scale
@@ -140,8 +158,9 @@ def measure(bench: Bench, case: str) -> dict:
             "model_gflops": model_flop / per_update / 1e9, "imagination_ms": 1000 * times["imagination"],
             "credit_ms": 1000 * times["credit"], "credit_gflops": credit_flop / times["credit"] / 1e9 if rollouts else 0,
             "ppo_ms": 1000 * times["ppo"], "iteration_s": iteration, "branch_rollouts": rollouts,
-            "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20, "replay_bytes_per_step":
-            bytes_per_step}
+            "peak_rss_gb": (torch.cuda.max_memory_allocated() / 2 ** 30 if bench.cuda else
+                            resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20),
+            "replay_bytes_per_step": bytes_per_step}
 
 
 def compare_precision():
@@ -179,19 +198,24 @@ def main(bench: Bench):
         print(json.dumps(measure(bench, bench.case)))
         return
     if bench.quick:
-        bench = replace(bench, cases=QUICK, imag_batch_size=1, model_updates=2, collect_steps=100)
-    peak32 = matmul_peak(torch.float32)
-    peak16 = matmul_peak(torch.bfloat16)
+        bench = replace(bench, cases=bench.cases or QUICK, imag_batch_size=1, model_updates=2, collect_steps=100)
+    bench = replace(bench, cases=bench.cases or FULL)
+    if bench.cuda and not torch.cuda.is_available():
+        sys.exit("error: --cuda given but torch sees no GPU")
+    device = torch.device("cuda" if bench.cuda else "cpu")
+    peak32 = matmul_peak(torch.float32, device)
+    peak16 = matmul_peak(torch.bfloat16, device)
     peak = peak16 if bench.precision == "bf16" else peak32
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, precision {bench.precision}; matmul peak "
+    where = torch.cuda.get_device_name() if bench.cuda else f"CPU, {torch.get_num_threads()} threads"
+    print(f"torch {torch.__version__}, {where}, precision {bench.precision}; matmul peak "
           f"fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s")
     print("| case | N | collect steps/s | model update ms (GFLOP/s, % peak) | imagination ms | credit ms "
           "(GFLOP/s, % peak) | PPO ms | default iteration s (model / imag / credit / PPO) | peak RSS GB | "
-          "replay B/step |")
+          "replay B/step |" + (" (peak memory: GPU)" if bench.cuda else ""))
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     results = {}
     flags = ["--precision", bench.precision, "--imag-batch-size", str(bench.imag_batch_size), "--model-updates",
-             str(bench.model_updates), "--collect-steps", str(bench.collect_steps)]
+             str(bench.model_updates), "--collect-steps", str(bench.collect_steps)] + ["--cuda"] * bench.cuda
     for case in bench.cases:
         out = subprocess.run([sys.executable, __file__, "--case", case, *flags], capture_output=True, text=True)
         if out.returncode:

@@ -16,3 +16,15 @@ def test_bench_train_quick_measures_every_phase_of_every_case():
                                             "mamujoco:HalfCheetah/2x3:rmco:8", "smac:3m:macd:8"]
     assert all(len(r) == 10 for r in rows)
     assert "matmul peak fp32" in out.stdout and "100k env steps" in out.stdout
+
+
+def test_gpu_check_dry_run_runs_every_step_on_the_cpu(tmp_path):
+    """benchmarks/gpu_check.sh --dry-run: the GPU check's steps at tiny sizes, CPU against CPU."""
+    out = subprocess.run(["bash", os.path.join(ROOT, "benchmarks", "gpu_check.sh"), "--dry-run", "--out",
+                          str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert out.returncode == 0, (out.stdout + out.stderr)[-2000:]
+    files = {p.name for p in tmp_path.iterdir()}
+    assert {"nvidia-smi.txt", "agreement.txt", "bench_train.txt", "metrics.jsonl", "args.json"} <= files
+    assert "agreement: within fp32 rounding" in (tmp_path / "agreement.txt").read_text()
+    assert "| mamujoco:HalfCheetah/2x3:macd:1 |" in (tmp_path / "bench_train.txt").read_text()
+    assert '"eval/episodic_return"' in (tmp_path / "metrics.jsonl").read_text()

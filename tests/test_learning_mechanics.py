@@ -149,6 +149,23 @@ def test_rollouts_from_terminal_start_states_carry_no_weight(module):
 
 
 @pytest.mark.parametrize("module", MODULES)
+def test_cf_every_imag_epoch_computes_eq9_once_per_imagination_epoch(module):
+    """--cf-every ppo-epoch (Algorithm 1) recomputes the advantages in each of the 3 PPO epochs; imag-epoch (the
+    authors' SMAC learner) once per imagination epoch, and its PPO epochs all use that one computation."""
+    for cf_every, computations in (("ppo-epoch", 2 * 3), ("imag-epoch", 2)):
+        learner, replay, rng = setup(module, imag_epochs=2, ppo_epochs=3, cf_every=cf_every)
+        seen, advantages, updates = [], learner.advantages, learner.ppo_update
+        learner.advantages = lambda d, stage: seen.append(advantages(d, stage)[0].clone()) or (seen[-1], 7)
+        used = []
+        learner.ppo_update = lambda d, adv, mb: used.append(adv) or updates(d, adv, mb)
+        logs = learner.train_policy(replay, rng, {})
+        assert len(seen) == computations and logs[-1]["credit/branch_rollouts"] == 7 * computations
+        if cf_every == "imag-epoch":  # the same normalised advantages in every PPO epoch of an imagination epoch
+            per_epoch = len(used) // 2
+            assert all(adv is used[0] for adv in used[:per_epoch]) and used[per_epoch] is not used[0]
+
+
+@pytest.mark.parametrize("module", MODULES)
 def test_normalize_advantages_by_hand(module):
     adv = torch.tensor([[1.0, 0.0], [3.0, 0.0], [2.0, 0.0], [6.0, 0.0]])  # agent 1 has no effect
     targets = torch.linspace(0, 100, 101)
