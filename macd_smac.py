@@ -1248,15 +1248,12 @@ if __name__ == "__main__":
         if args.track:
             wandb.log(metrics, step=global_step)
 
-    def boundary(before_episode_end_work: bool = False):
+    def boundary(episode_end_work: bool = False):
         """The run at an episode end, before the next reset: all that is needed to redo what follows exactly (the
-        networks do not change within an episode). With before_episode_end_work, taken before that episode end's
-        training and evaluation, with a copy of the networks they change: a run stopped during them redoes them."""
-        at = {"rng": rng_states(rng, [env, eval_env]), "replay": (replay.pos, replay.size),
-              "counters": copy.deepcopy(counters), "episode_end_work": before_episode_end_work}
-        if before_episode_end_work:
-            at["learner"] = copy.deepcopy(learner.state_dict())
-        return at
+        networks do not change within an episode). episode_end_work: taken before that episode end's training and
+        evaluation, which a run resumed from it redoes."""
+        return {"rng": rng_states(rng, [env, eval_env]), "replay": (replay.pos, replay.size),
+                "counters": copy.deepcopy(counters), "episode_end_work": episode_end_work}
 
     def save(at):
         save_checkpoint(run_dir, {"args": asdict(args), "learner": at.get("learner") or learner.state_dict(),
@@ -1310,9 +1307,13 @@ if __name__ == "__main__":
         every, redo_episode_end, work_logs, video = args.train_every, False, [], None
         learn = ((not every or global_step // every > counters["last_train"] // every)
                  and args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len)
-        interval = args.eval_interval
-        evaluation = interval and global_step // interval > counters["last_eval"] // interval
-        before = boundary(before_episode_end_work=True) if args.save_model and (learn or evaluation) else None
+        every_eval = args.eval_interval
+        evaluation = every_eval and global_step // every_eval > counters["last_eval"] // every_eval
+        before = None  # with --save-model, what a stop during this work saves: the run before it
+        if args.save_model and (learn or evaluation):
+            before = boundary(episode_end_work=True)
+            if learn:  # training changes the networks: keep them as they are now
+                before["learner"] = copy.deepcopy(learner.state_dict())
         try:  # the episode end's work; its logs are written once all of it is done
             if learn:
                 counters["last_train"] = global_step
