@@ -28,3 +28,15 @@ def test_gpu_check_dry_run_runs_every_step_on_the_cpu(tmp_path):
     assert "agreement: within fp32 rounding" in (tmp_path / "agreement.txt").read_text()
     assert "| mamujoco:HalfCheetah/2x3:macd:1 |" in (tmp_path / "bench_train.txt").read_text()
     assert '"eval/episodic_return"' in (tmp_path / "metrics.jsonl").read_text()
+
+
+def test_targets_fixed_policies_bracket_random_play():
+    """The yardstick for the continuous task's first evaluations: the optimum scores 1, standing still about random
+    play (0), and one constant step for every agent, whatever it observes, below random play."""
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "targets_fixed_policies.py"),
+                          "--agent-conf", "4x2", "--episodes", "16"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    scores = {line.split(":")[0]: float(line.rsplit(" ", 1)[1]) for line in out.stdout.splitlines()}
+    assert scores["straight at the target (the optimum)"] == 1.0
+    assert abs(scores["stand still (a = 0)"]) < 0.1
+    assert scores["one constant full step (a = (1, 1, ...))"] < -0.2
