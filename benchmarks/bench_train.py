@@ -93,9 +93,10 @@ def flops(fn) -> float:
 
 
 def measure(bench: Bench, case: str) -> dict:
-    if bench.code:  # the scripts (and envs/) of another checkout; this checkout's time_iteration helper
+    from time_iteration import fill_replay  # this checkout's helper; it puts this checkout first on sys.path
+
+    if bench.code:  # so the other checkout's scripts (and envs/) go in front of it only now
         sys.path.insert(0, os.path.abspath(bench.code))
-    from time_iteration import fill_replay
 
     script, env_name, credit, hc = case.split(":")
     discrete = script == "smac"

@@ -40,3 +40,13 @@ def test_targets_fixed_policies_bracket_random_play():
     assert scores["straight at the target (the optimum)"] == 1.0
     assert abs(scores["stand still (a = 0)"]) < 0.1
     assert scores["one constant full step (a = (1, 1, ...))"] < -0.2
+
+
+def test_bench_train_baseline_imports_the_other_checkouts_scripts(tmp_path):
+    """--code (what --baseline runs) must time the other checkout's scripts, not this one's: a script there that
+    fails on import must fail the case."""
+    (tmp_path / "macd_mamujoco.py").write_text("raise SystemExit('the other checkout was imported')\n")
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "bench_train.py"), "--case",
+                          "mamujoco:HalfCheetah/2x3:macd:1", "--code", str(tmp_path)], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode != 0 and "the other checkout was imported" in out.stderr
