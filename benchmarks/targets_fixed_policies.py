@@ -13,7 +13,7 @@ import numpy as np
 import tyro
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from envs.targets import Targets, normalized_return  # noqa: E402
+from envs.targets import STEP, Targets, normalized_return  # noqa: E402
 
 
 @dataclass
@@ -21,15 +21,21 @@ class Config:
     agent_conf: str = "4x2"
     """NxA+L of the task"""
     episodes: int = 64
+    """episodes per policy, seeds 0 to episodes - 1"""
 
 
-POLICIES = {  # obs (N, 2A): own position, then own target
-    "stand still (a = 0)": lambda obs: np.zeros_like(obs[:, : obs.shape[1] // 2]),
-    "one constant half step (a = (0.5, 0, ...))": lambda obs: np.eye(obs.shape[1] // 2)[np.zeros(len(obs), int)] * 0.5,
-    "one constant full step (a = (1, 1, ...))": lambda obs: np.ones_like(obs[:, : obs.shape[1] // 2]),
-    "away from the centre (a = sign(p))": lambda obs: np.sign(obs[:, : obs.shape[1] // 2]),
-    "straight at the target (the optimum)": lambda obs: np.clip((obs[:, obs.shape[1] // 2:] - obs[:, : obs.shape[1] // 2])
-                                                               / 0.25, -1, 1),
+def half_step(pos):
+    a = np.zeros_like(pos)
+    a[:, 0] = 0.5
+    return a
+
+
+POLICIES = {  # every agent's action from its own position and target, (N, A) each
+    "stand still (a = 0)": lambda pos, goal: np.zeros_like(pos),
+    "one constant half step (a = (0.5, 0, ...))": lambda pos, goal: half_step(pos),
+    "one constant full step (a = (1, 1, ...))": lambda pos, goal: np.ones_like(pos),
+    "away from the centre (a = sign(p))": lambda pos, goal: np.sign(pos),
+    "straight at the target (the optimum)": lambda pos, goal: np.clip((goal - pos) / STEP, -1, 1),
 }
 
 
@@ -41,7 +47,7 @@ def main(cfg: Config):
             obs, _ = env.reset(seed=seed)
             total, done = 0.0, False
             while not done:
-                obs, _, reward, terminated, truncated = env.step(policy(obs))
+                obs, _, reward, terminated, truncated = env.step(policy(*np.split(obs, 2, -1)))
                 total, done = total + reward, terminated or truncated
             returns.append(total)
             references.append(env.reference_returns())
