@@ -318,11 +318,11 @@ def mlp(inp: int, out: int, hidden: int, layers: int, zero_out: bool = False) ->
     return nn.Sequential(*mods)
 
 
-def with_agent_id(x):
-    """Append the agent-id one-hot to per-agent inputs (..., N, D): parameters are shared across agents."""
-    n = x.shape[-2]
-    eye = torch.eye(n, device=x.device, dtype=x.dtype).expand(*x.shape[:-2], n, n)
-    return torch.cat([x, eye], -1)
+def per_agent(net: nn.Sequential, x):
+    """net([x_i, one-hot id of agent i]) for per-agent inputs x (..., N, D): parameters are shared across agents.
+    The id's columns of the first layer's weight are added as a per-agent bias instead of concatenated (same sum)."""
+    first, n = net[0], x.shape[-2]
+    return net[1:](F.linear(x, first.weight[:, :-n], first.bias) + first.weight[:, -n:].T)
 
 
 class LayerNormGRUCell(nn.Module):
@@ -353,8 +353,21 @@ class AgentTransformer(nn.Module):
         self.encoder = nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(dim), enable_nested_tensor=False)
 
     def forward(self, x):
-        e = self.embed(with_agent_id(x))
-        return self.encoder(e.reshape(-1, *e.shape[-2:])).view_as(e)
+        """The encoder's pre-norm layers written out for a few tokens (its parameters, its arithmetic), attention as
+        products over the N x N agent pairs: faster than the general batched path for small N."""
+        e = per_agent(self.embed, x)
+        for layer in self.encoder.layers:
+            e = e + self.attention(layer.self_attn, layer.norm1(e))
+            e = e + layer.linear2(F.silu(layer.linear1(layer.norm2(e))))
+        return self.encoder.norm(e)
+
+    @staticmethod
+    def attention(mha: nn.MultiheadAttention, x):
+        """Multi-head self-attention over the agent axis: x (..., N, dim) -> (..., N, dim)."""
+        q, k, v = F.linear(x, mha.in_proj_weight, mha.in_proj_bias).unflatten(-1, (3, mha.num_heads, -1)).unbind(-3)
+        scores = (q.unsqueeze(-3) * k.unsqueeze(-4)).sum(-1) / math.sqrt(q.shape[-1])  # (..., N, N, heads)
+        out = (scores.softmax(-2).unsqueeze(-1) * v.unsqueeze(-4)).sum(-3)  # (..., N, heads, dim / heads)
+        return mha.out_proj(out.flatten(-2))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -398,12 +411,15 @@ class WorldModel(nn.Module):
         return torch.log((1 - self.unimix) * probs + self.unimix / self.classes)
 
     def sample(self, logits, uniform=None):
-        """One-hot sample, straight-through gradients. `uniform` (same shape) lets branches share their randomness."""
+        """One-hot Gumbel-max sample, straight-through gradients where gradients are recorded. `uniform` (the shape
+        of logits or one that broadcasts to it) lets branches share their randomness."""
         uniform = torch.rand_like(logits) if uniform is None else uniform
         gumbel = -torch.log(-torch.log(uniform.clamp(1e-20, 1 - 1e-7)))
-        onehot = F.one_hot((logits + gumbel).argmax(-1), self.classes).to(logits.dtype)
-        probs = logits.exp()
-        return (onehot + probs - probs.detach()).flatten(-2)
+        onehot = torch.zeros_like(logits).scatter_(-1, (logits + gumbel).argmax(-1, keepdim=True), 1.0)
+        if torch.is_grad_enabled():
+            probs = logits.exp()
+            onehot = onehot + probs - probs.detach()
+        return onehot.flatten(-2)
 
     def recurrent(self, h, z, a):
         """Communication block e_t = g(z_{t-1}, a_{t-1}) over agents, recurrent model h_{i,t} = f(h_{i,t-1}, e_{i,t})"""
@@ -423,7 +439,7 @@ class WorldModel(nn.Module):
         return h, self.sample(post), post
 
     def embed(self, obs):
-        return self.encoder(with_agent_id(symlog(obs)))
+        return per_agent(self.encoder, symlog(obs))
 
     def observe(self, obs, prev_act, first):
         """Posterior filter over replayed sequences (T, B, N, .); returns h, z, prior and posterior logits."""
@@ -450,7 +466,7 @@ class WorldModel(nn.Module):
         observations mapped onto the state entries they copy."""
         if self.world_model == "cide":
             return symexp(self.state_head(self.features(h, z)))
-        return symexp(self.obs_head(with_agent_id(torch.cat([h, z], -1)))).flatten(-2) @ self.obs_to_state
+        return symexp(per_agent(self.obs_head, torch.cat([h, z], -1))).flatten(-2) @ self.obs_to_state
 
     def loss(self, batch, args: Args):
         """Eq. 5/6: L_pred + beta_dyn L_dyn + beta_rep L_rep, averaged over (T, B)."""
@@ -460,7 +476,7 @@ class WorldModel(nn.Module):
         if self.world_model == "cide":  # -ln p(s_t | x_t): unit Gaussian in symlog space
             pred = {"pred_state": 0.5 * (self.state_head(f) - symlog(batch["state"])).pow(2).sum(-1).mean()}
         else:  # -sum_i ln p(o_{i,t} | x_{i,t}), the same Gaussian, padded entries left out
-            err = self.obs_head(with_agent_id(torch.cat([h, z], -1))) - symlog(batch["obs"])
+            err = per_agent(self.obs_head, torch.cat([h, z], -1)) - symlog(batch["obs"])
             pred = {"pred_obs": 0.5 * (err.pow(2) * self.obs_mask).sum((-2, -1)).mean()}
         losses = pred | {
             "pred_reward": self.twohot.loss(self.reward_head(f), batch["reward"]).mean(),
@@ -493,7 +509,7 @@ class Actor(nn.Module):
         self.register_buffer("mask", torch.as_tensor(act_mask))
 
     def dist(self, x):
-        mean, raw_std = self.net(with_agent_id(x)).float().chunk(2, -1)
+        mean, raw_std = per_agent(self.net, x).float().chunk(2, -1)
         std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(raw_std + 2.0)
         mean = torch.tanh(mean) if self.bounded else mean
         return torch.distributions.Normal(mean, std, validate_args=False)  # NaN reaches the losses, which skip it
@@ -559,20 +575,19 @@ def counterfactual_q(wm: WorldModel, actor: Actor, critic: Critic, h, z, first, 
     All branches of a start state share their random numbers (latent samples, action noise), so a first action that
     changes nothing changes Q by nothing but the float rounding of batched matrix products (about 1e-7)."""
     B, K, N, A = first.shape
-    fold = lambda t: t.unsqueeze(1).expand(B, K, *t.shape[1:]).reshape(B * K, *t.shape[1:])
-    h, z, act = fold(h), fold(z), first.flatten(0, 1)
-    q = torch.zeros(B * K, device=first.device)
+    h, z, act = h[:, None].expand(B, K, *h.shape[1:]), z[:, None].expand(B, K, *z.shape[1:]), first  # (B, K, N, .)
+    q = torch.zeros(B, K, device=first.device)
     disc = torch.ones_like(q)
     for k in range(max(cf_horizon, 1)):  # H_c = 0: one transition, then the critic alone
-        uniform = fold(torch.rand(B, N, wm.groups, wm.classes, device=first.device))
+        uniform = torch.rand(B, 1, N, wm.groups, wm.classes, device=first.device)  # (B, 1, ...): one per start state
         h, z = wm.img_step(h, z, act, uniform)
         if k < cf_horizon:
             r, c = wm.reward_cont(h, z)
             q, disc = q + disc * r, disc * gamma * c
         if k + 1 < cf_horizon:
-            noise = fold(torch.randn(B, N, A, device=first.device))
+            noise = torch.randn(B, 1, N, A, device=first.device)
             act = actor.sample(torch.cat([h, z], -1), noise)[0]
-    return (q + disc * critic.value(h, z)).view(B, K)
+    return q + disc * critic.value(h, z)
 
 
 # Every credit rule is a set of K branches per start state and, for each agent i, P pairs of branches (plus, minus)

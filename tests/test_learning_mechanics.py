@@ -254,7 +254,7 @@ def test_smac_attack_chances_survive_in_imagination_on_real_smax_data():
         h, z = wm.observe(batch["obs"], batch["prev_act"], batch["first"])[:2]
         h1, z1 = wm.img_step(h[:-1], z[:-1], batch["prev_act"][1:])  # one prior step, with the real actions
         imagined = wm.avail(h1, z1)
-        prob = torch.sigmoid(wm.avail_head(macd_smac.with_agent_id(torch.cat([h1, z1], -1))))
+        prob = torch.sigmoid(macd_smac.per_agent(wm.avail_head, torch.cat([h1, z1], -1)))
     real = batch["avail"][1:] > 0
     real[..., :env.first_attack] = False  # the attacks only
     keep = (batch["first"][1:] == 0)[..., None, None] & real
@@ -291,3 +291,54 @@ def test_bounded_actor_mean_clips_instead_of_squashing():
         noise = torch.randn(64, 2, 2)
         a, u, _ = bounded.actor.sample(x, noise)
         assert torch.equal(a, u.clamp(-1, 1)) and not torch.equal(a, torch.tanh(u))
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_written_out_layers_compute_what_torch_layers_compute(module):
+    """per_agent adds the id's weight columns as a per-agent bias: the first layer over [x, one-hot id]; the
+    AgentTransformer's written-out layers: nn.TransformerEncoder with the same parameters."""
+    torch.manual_seed(0)
+    x = torch.randn(5, 2, 3, 6)
+    net = module.mlp(6 + 3, 4, 8, 2)
+    assert torch.allclose(module.per_agent(net, x), net(torch.cat([x, torch.eye(3).expand(5, 2, 3, 3)], -1)), atol=1e-6)
+    tf = module.AgentTransformer(6, 3, 16, 2, 4, 32)
+    e = module.per_agent(tf.embed, x).flatten(0, 1)
+    assert torch.allclose(tf(x), tf.encoder(e).view(5, 2, 3, 16), atol=1e-5)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_counterfactual_q_is_one_plain_rollout_per_branch(module):
+    """Eq. 9's batched rollout (all branches at once, random numbers drawn once per start state) against a loop over
+    the branches, one rollout each, from the same random numbers: the same Q to float rounding."""
+    learner, _, _ = setup(module)
+    wm, actor, critic, N, B, hc, gamma = learner.wm, learner.actor, learner.slow_critic, 2, 6, 3, 0.9
+    S = wm.groups * wm.classes
+    with torch.no_grad():
+        for head in (wm.reward_head, critic.head):  # not the zero init: Q of order 1
+            torch.nn.init.normal_(head[-1].weight, std=0.3)
+        h = torch.randn(B, N, wm.deter_dim)
+        z = wm.sample(wm.logits(torch.randn(B, N, S)))
+        A = wm.comm.embed[0].in_features - S - N
+        a = torch.eye(A)[torch.randint(0, A, (B, N))] if module is macd_smac else torch.rand(B, N, A) * 2 - 1
+        first = module.coalition_actions(a, module.macd_coalitions(N)[0], 0.0)  # (B, N + 1, N, A)
+    torch.manual_seed(3)
+    q = module.counterfactual_q(wm, actor, critic, h, z, first, hc, gamma)
+    torch.manual_seed(3)  # the same draws in the same order: per step latents, then the actions' (and availability's)
+    draws = []
+    for k in range(hc):
+        draws.append([torch.rand(B, N, wm.groups, wm.classes)])
+        if k + 1 < hc:
+            draws[-1] += [torch.rand(B, N, A) for _ in range(2)] if module is macd_smac else [torch.randn(B, N, A)]
+    with torch.no_grad():
+        for branch in range(N + 1):
+            hb, zb, act, ret, disc = h, z, first[:, branch], torch.zeros(B), torch.ones(B)
+            for k in range(hc):
+                hb, zb = wm.img_step(hb, zb, act, draws[k][0])
+                r, c = wm.reward_cont(hb, zb)
+                ret, disc = ret + disc * r, disc * gamma * c
+                if k + 1 < hc:
+                    x = torch.cat([hb, zb], -1)
+                    act = (actor.sample(x, wm.avail(hb, zb, draws[k][2]), draws[k][1])[0] if module is macd_smac
+                           else actor.sample(x, draws[k][1])[0])
+            assert torch.allclose(q[:, branch], ret + disc * critic.value(hb, zb), atol=1e-4)
+        assert q.std() > 0.1

@@ -52,7 +52,7 @@ def test_shared_math_in_both_scripts(module):
 
 
 SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_return", "imagination_weights", "mlp",
-          "with_agent_id", "LayerNormGRUCell", "normalize_advantages",
+          "per_agent", "LayerNormGRUCell", "normalize_advantages",
           "AgentTransformer", "Critic", "credit_advantage", "coalition_actions", "macd_coalitions",
           "shapley_coalitions", "coma_actions", "ppo_actor_loss", "critic_loss", "state_error", "write_state_error",
           "timed", "mean_logs", "rng_states", "set_rng_states", "save_checkpoint", "load_checkpoint", "saved_args",
