@@ -58,9 +58,9 @@ class Bench:
     """env steps of the measured data collection with the policy"""
     compare_precision: bool = False
     """instead of the cases: bf16 against fp32 advantages on the same imagined states and random numbers"""
-    baseline: str | None = None
-    """another checkout (an older commit's worktree, prepared as docs/performance.md says): every case also runs with
-    its scripts, right after this checkout's, and the ratio of their default iterations is printed"""
+    baseline: tuple[str, ...] = ()
+    """other checkouts (an older commit's worktree, prepared as docs/performance.md says): every case also runs with
+    their scripts, right after this checkout's, and the ratios of the default iterations are printed"""
     case: str | None = None
     """(internal) run this one case and print its figures as JSON"""
     code: str | None = None
@@ -222,19 +222,19 @@ def main(bench: Bench):
           "(GFLOP/s, % peak) | PPO ms | default iteration s (model / imag / credit / PPO) | peak RSS GB | "
           "replay B/step |" + (" (peak memory: GPU)" if bench.cuda else ""))
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    results, baseline = {}, {}
+    results, baseline = {}, {code: {} for code in bench.baseline}
     flags = ["--precision", bench.precision, "--imag-batch-size", str(bench.imag_batch_size), "--model-updates",
              str(bench.model_updates), "--collect-steps", str(bench.collect_steps)] + ["--cuda"] * bench.cuda
-    runs = [(case, code) for case in bench.cases for code in [None] + [bench.baseline] * bool(bench.baseline)]
-    for case, code in runs:  # a case with this checkout's code, then (with --baseline) with the other's
+    runs = [(case, code) for case in bench.cases for code in [None, *bench.baseline]]
+    for case, code in runs:  # a case with this checkout's code, then (with --baseline) with the others'
         command = [sys.executable, __file__, "--case", case, *flags] + ["--code", code] * bool(code)
         out = subprocess.run(command, capture_output=True, text=True)
         if out.returncode:
             sys.exit(f"error: case {case} failed{' with ' + code if code else ''}: "
                      f"{(out.stderr.strip().splitlines() or [''])[-1]}")
-        r = (baseline if code else results)[case] = json.loads(out.stdout.strip().splitlines()[-1])
+        r = (baseline[code] if code else results)[case] = json.loads(out.stdout.strip().splitlines()[-1])
         it = r["iteration_s"]
-        print(f"| {case}{' (baseline)' * bool(code)} | {r['N']} | {r['collect_sps']:.0f} | {r['model_update_ms']:.0f} ({r['model_gflops']:.0f}, "
+        print(f"| {case}{f' ({code})' * bool(code)} | {r['N']} | {r['collect_sps']:.0f} | {r['model_update_ms']:.0f} ({r['model_gflops']:.0f}, "
               f"{100 * r['model_gflops'] / peak:.0f} %) | {r['imagination_ms']:.0f} | {r['credit_ms']:.0f} "
               f"({r['credit_gflops']:.0f}, {100 * r['credit_gflops'] / peak:.0f} %) | {r['ppo_ms']:.0f} | "
               f"{sum(it.values()):.0f} ({it['model']:.0f} / {it['imagination']:.0f} / {it['credit']:.0f} / "
@@ -242,9 +242,12 @@ def main(bench: Bench):
     print(f"measured per case: {bench.model_updates} world-model updates, {bench.imag_batch_size} replayed sequences; "
           "default iteration = model_epochs updates + imag_epochs x (imagination + ppo_epochs x (credit + PPO)) at "
           "each script's default imagination batch")
-    for case in baseline:
-        old, new = (sum(r[case]["iteration_s"].values()) for r in (baseline, results))
-        print(f"{case}: default iteration {old:.0f} s with {bench.baseline}, {new:.0f} s here: {old / new:.2f}x faster")
+    for code, cases in baseline.items():
+        for case in cases:
+            old, new = (sum(r[case]["iteration_s"].values()) for r in (cases, results))
+            credit = cases[case]["credit_ms"] / results[case]["credit_ms"]
+            print(f"{case}: default iteration {old:.0f} s with {code}, {new:.0f} s here: {old / new:.2f}x faster "
+                  f"(credit phase {credit:.2f}x)")
     one, twenty = "mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:20"
     if one in results and twenty in results:
         ratio = sum(results[twenty]["iteration_s"].values()) / sum(results[one]["iteration_s"].values())
