@@ -169,7 +169,7 @@ class HandWorld:
         return a[..., :1].clone(), z
 
     def reward_cont(self, h, z):
-        return 2 * h[:, 0, 0] + 1, torch.full_like(h[:, 0, 0], self.cont)
+        return 2 * h[..., 0, 0] + 1, torch.full_like(h[..., 0, 0], self.cont)
 
 
 class HandActor:
@@ -194,7 +194,7 @@ def test_counterfactual_advantage_on_hand_built_model(hc, cont):
     gamma, a0 = 0.9, torch.tensor([0.3, -0.7])
     a = torch.stack([a0, torch.tensor([0.9, 0.1])], 1)[..., None]  # (B=2, N=2, A=1): agents 0 and 1
     h, z = torch.zeros(2, 2, 1), torch.zeros(2, 2, 1)
-    q, adv = macd_q(HandWorld(cont), HandActor(), HandCritic(lambda h: torch.full_like(h[:, 0, 0], 10.0)), h, z, a,
+    q, adv = macd_q(HandWorld(cont), HandActor(), HandCritic(lambda h: torch.full_like(h[..., 0, 0], 10.0)), h, z, a,
                     hc, gamma)
     # factual branch by hand: r_1 = 2 a0 + 1, then r = 2 * 0.5 + 1 = 2 from the policy, then gamma^Hc c^Hc V = 10
     d = gamma * cont
@@ -207,7 +207,7 @@ def test_counterfactual_advantage_on_hand_built_model(hc, cont):
 def test_counterfactual_horizon_zero_is_critic_only():
     a = torch.tensor([[[0.4], [0.9]]])
     h = z = torch.zeros(1, 2, 1)
-    q, adv = macd_q(HandWorld(), HandActor(), HandCritic(lambda h: 3 * h[:, 0, 0]), h, z, a, 0, 0.9)
+    q, adv = macd_q(HandWorld(), HandActor(), HandCritic(lambda h: 3 * h[..., 0, 0]), h, z, a, 0, 0.9)
     # no reward term: Q = V(x'_1), and V reads agent 0's first action only
     assert torch.allclose(q, torch.tensor([[1.2, 0.0, 1.2]]))
     assert torch.equal(adv, torch.tensor([[1.2, 0.0]]))
@@ -225,7 +225,7 @@ def test_macd_branches_replace_one_agent_by_default():
 
 # --- every credit rule on hand-built models with known answers ----------------------------------------------------
 class ActionWorld:
-    """The state after a transition is the joint action itself (h = a, (B, N, 1)), the reward is reward_fn of it;
+    """The state after a transition is the joint action itself (h = a, (..., N, 1)), the reward is reward_fn of it;
     with H_c = 1 and V = 0, Q(branch) = reward_fn(first joint action)."""
     groups, classes = 1, 2
 
@@ -236,7 +236,7 @@ class ActionWorld:
         return a.clone(), z
 
     def reward_cont(self, h, z):
-        return self.reward_fn(h[..., 0]), torch.ones(h.shape[0])
+        return self.reward_fn(h[..., 0]), torch.ones(h.shape[:-2])
 
 
 class GaussianActor:
@@ -249,7 +249,7 @@ class GaussianActor:
 
 def rule_advantage(rule, reward_fn, a, samples=8, shapley_exact_max=6):
     """The advantages (B, N) of `rule` with the first actions a (B, N, 1), d = 0, H_c = 1, V = 0."""
-    wm, actor, critic = ActionWorld(reward_fn), GaussianActor(), HandCritic(lambda h: torch.zeros(h.shape[0]))
+    wm, actor, critic = ActionWorld(reward_fn), GaussianActor(), HandCritic(lambda h: torch.zeros(h.shape[:-2]))
     B, N = a.shape[:2]
     h = z = torch.zeros(B, N, 1)
     if rule == "coma":
@@ -267,7 +267,7 @@ TERMS = [lambda x: 3 * x, lambda x: x ** 2 + 1, lambda x: torch.sin(x)]  # f_i, 
 
 
 def additive(x):
-    return sum(f(x[:, i]) for i, f in enumerate(TERMS))
+    return sum(f(x[..., i]) for i, f in enumerate(TERMS))
 
 
 @pytest.mark.parametrize("rule", ["macd", "shapley"])
@@ -285,7 +285,7 @@ def test_additive_reward_coma_gives_own_term_minus_its_expectation():
 
 
 def both_act(x):  # the "AND" reward: 1 if agents 0 and 1 both act (a != d = 0); agent 2 changes nothing
-    return ((x[:, 0] != 0) & (x[:, 1] != 0)).float()
+    return ((x[..., 0] != 0) & (x[..., 1] != 0)).float()
 
 
 @pytest.mark.parametrize("rule,expected", [("macd", [1.0, 1.0, 0.0]), ("shapley", [0.5, 0.5, 0.0])])
@@ -296,7 +296,7 @@ def test_and_reward(rule, expected):
 @pytest.mark.parametrize("rule", ["macd", "coma", "shapley"])
 def test_agent_without_effect_gets_exactly_zero(rule):
     def reward(x):  # agent 2 changes nothing
-        return torch.exp(x[:, 0]) * x[:, 1] + 0.3 * x[:, 1] ** 3
+        return torch.exp(x[..., 0]) * x[..., 1] + 0.3 * x[..., 1] ** 3
 
     torch.manual_seed(0)
     adv = rule_advantage(rule, reward, A3, samples=7, shapley_exact_max=6 if rule != "shapley" else 2)
@@ -311,7 +311,7 @@ def test_shapley_exact_weights_and_monte_carlo_convergence():
     a = torch.tensor([[[0.8], [-0.6], [1.2], [0.4]]])
 
     def reward(x):  # N = 4 with interactions
-        return x[:, 0] * x[:, 1] + torch.relu(x[:, 2] + x[:, 3]) * x[:, 0] + x[:, 1] * x[:, 2] * x[:, 3] + x[:, 3]
+        return x[..., 0] * x[..., 1] + torch.relu(x[..., 2] + x[..., 3]) * x[..., 0] + x[..., 1] * x[..., 2] * x[..., 3] + x[..., 3]
 
     exact = rule_advantage("shapley", reward, a, shapley_exact_max=4)
     # efficiency: the Shapley values add up to Q(everybody acts) - Q(nobody acts)

@@ -268,7 +268,7 @@ class HandWorld:
         return a.clone(), z
 
     def reward_cont(self, h, z):
-        return h[:, 0, 2], torch.ones(h.shape[0])
+        return h[..., 0, 2], torch.ones(h.shape[:-2])
 
     def avail(self, h, z, uniform=None):
         return torch.ones_like(h, dtype=torch.bool)
@@ -285,7 +285,7 @@ class HandActor:
 
 class HandCritic:
     def value(self, h, z):
-        return torch.full((h.shape[0],), 5.0)
+        return torch.full(h.shape[:-2], 5.0)
 
 
 @pytest.mark.parametrize("default,expected", [(0.0, [1.0, 0.0]), (torch.eye(4)[2], [0.0, 0.0])])
@@ -309,7 +309,7 @@ class TableWorld:
         return a.clone(), z
 
     def reward_cont(self, h, z):
-        return (h * self.TABLE).sum((-2, -1)), torch.ones(h.shape[0])
+        return (h * self.TABLE).sum((-2, -1)), torch.ones(h.shape[:-2])
 
 
 class TableActor:
