@@ -353,8 +353,8 @@ class AgentTransformer(nn.Module):
         self.encoder = nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(dim), enable_nested_tensor=False)
 
     def forward(self, x):
-        """The encoder's pre-norm layers written out for a few tokens (its parameters, its arithmetic), attention as
-        products over the N x N agent pairs: faster than the general batched path for small N."""
+        """The encoder's pre-norm layers written out (its parameters, its arithmetic): faster for a few tokens than
+        the general path of nn.TransformerEncoderLayer, which reshapes for padding masks and nested tensors."""
         e = per_agent(self.embed, x)
         for layer in self.encoder.layers:
             e = e + self.attention(layer.self_attn, layer.norm1(e))
@@ -364,10 +364,9 @@ class AgentTransformer(nn.Module):
     @staticmethod
     def attention(mha: nn.MultiheadAttention, x):
         """Multi-head self-attention over the agent axis: x (..., N, dim) -> (..., N, dim)."""
-        q, k, v = F.linear(x, mha.in_proj_weight, mha.in_proj_bias).unflatten(-1, (3, mha.num_heads, -1)).unbind(-3)
-        scores = (q.unsqueeze(-3) * k.unsqueeze(-4)).sum(-1) / math.sqrt(q.shape[-1])  # (..., N, N, heads)
-        out = (scores.softmax(-2).unsqueeze(-1) * v.unsqueeze(-4)).sum(-3)  # (..., N, heads, dim / heads)
-        return mha.out_proj(out.flatten(-2))
+        qkv = F.linear(x, mha.in_proj_weight, mha.in_proj_bias).unflatten(-1, (3, mha.num_heads, -1))
+        q, k, v = qkv.transpose(-2, -4).unbind(-3)  # each (..., heads, N, dim / heads)
+        return mha.out_proj(F.scaled_dot_product_attention(q, k, v).transpose(-2, -3).flatten(-2))
 
 
 # ---------------------------------------------------------------------------------------------------------------
