@@ -22,6 +22,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, replace
+from statistics import median
 from typing import Literal
 
 import numpy as np
@@ -61,6 +62,9 @@ class Bench:
     baseline: tuple[str, ...] = ()
     """other checkouts (an older commit's worktree, prepared as docs/performance.md says): every case also runs with
     their scripts, right after this checkout's, and the ratios of the default iterations are printed"""
+    repeats: int = 1
+    """run every case (with every checkout) this many times, in interleaved rounds; ratios are taken within a round
+    and their median and range printed (this machine's speed drifts by 10-30 % between minutes)"""
     case: str | None = None
     """(internal) run this one case and print its figures as JSON"""
     code: str | None = None
@@ -222,17 +226,18 @@ def main(bench: Bench):
           "(GFLOP/s, % peak) | PPO ms | default iteration s (model / imag / credit / PPO) | peak RSS GB | "
           "replay B/step |" + (" (peak memory: GPU)" if bench.cuda else ""))
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    results, baseline = {}, {code: {} for code in bench.baseline}
+    runs = {code: {case: [] for case in bench.cases} for code in [None, *bench.baseline]}  # code -> case -> rounds
     flags = ["--precision", bench.precision, "--imag-batch-size", str(bench.imag_batch_size), "--model-updates",
              str(bench.model_updates), "--collect-steps", str(bench.collect_steps)] + ["--cuda"] * bench.cuda
-    runs = [(case, code) for case in bench.cases for code in [None, *bench.baseline]]
-    for case, code in runs:  # a case with this checkout's code, then (with --baseline) with the others'
+    order = [(case, code) for case in bench.cases for _ in range(bench.repeats) for code in runs]
+    for case, code in order:  # a case with this checkout's code, then (with --baseline) with the others', per round
         command = [sys.executable, __file__, "--case", case, *flags] + ["--code", code] * bool(code)
         out = subprocess.run(command, capture_output=True, text=True)
         if out.returncode:
             sys.exit(f"error: case {case} failed{' with ' + code if code else ''}: "
                      f"{(out.stderr.strip().splitlines() or [''])[-1]}")
-        r = (baseline[code] if code else results)[case] = json.loads(out.stdout.strip().splitlines()[-1])
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        runs[code][case].append(r)
         it = r["iteration_s"]
         print(f"| {case}{f' ({code})' * bool(code)} | {r['N']} | {r['collect_sps']:.0f} | {r['model_update_ms']:.0f} ({r['model_gflops']:.0f}, "
               f"{100 * r['model_gflops'] / peak:.0f} %) | {r['imagination_ms']:.0f} | {r['credit_ms']:.0f} "
@@ -242,12 +247,16 @@ def main(bench: Bench):
     print(f"measured per case: {bench.model_updates} world-model updates, {bench.imag_batch_size} replayed sequences; "
           "default iteration = model_epochs updates + imag_epochs x (imagination + ppo_epochs x (credit + PPO)) at "
           "each script's default imagination batch")
-    for code, cases in baseline.items():
-        for case in cases:
-            old, new = (sum(r[case]["iteration_s"].values()) for r in (cases, results))
-            credit = cases[case]["credit_ms"] / results[case]["credit_ms"]
-            print(f"{case}: default iteration {old:.0f} s with {code}, {new:.0f} s here: {old / new:.2f}x faster "
-                  f"(credit phase {credit:.2f}x)")
+    for code in bench.baseline:
+        for case in bench.cases:
+            pairs = list(zip(runs[code][case], runs[None][case]))  # (baseline, this checkout) of each round
+            faster = sorted(sum(old["iteration_s"].values()) / sum(new["iteration_s"].values()) for old, new in pairs)
+            credit = sorted(old["credit_ms"] / new["credit_ms"] for old, new in pairs)
+            print(f"{case} against {code}: this checkout's default iteration {median(faster):.2f}x faster, credit phase "
+                  f"{median(credit):.2f}x (median of {len(pairs)} rounds; range {faster[0]:.2f}-{faster[-1]:.2f}x and "
+                  f"{credit[0]:.2f}-{credit[-1]:.2f}x)")
+    # below: the fastest round of each case (the least disturbed by the machine)
+    results = {case: min(rs, key=lambda r: sum(r["iteration_s"].values())) for case, rs in runs[None].items()}
     one, twenty = "mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:20"
     if one in results and twenty in results:
         ratio = sum(results[twenty]["iteration_s"].values()) / sum(results[one]["iteration_s"].values())

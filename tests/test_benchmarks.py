@@ -50,3 +50,17 @@ def test_bench_train_baseline_imports_the_other_checkouts_scripts(tmp_path):
                           "mamujoco:HalfCheetah/2x3:macd:1", "--code", str(tmp_path)], capture_output=True, text=True,
                          timeout=300)
     assert out.returncode != 0 and "the other checkout was imported" in out.stderr
+
+
+def test_bench_train_repeats_interleave_the_checkouts_and_take_ratios_within_rounds():
+    """--repeats 2 with a baseline: rows alternate this checkout / the baseline, and one ratio line per case gives
+    the median of the 2 rounds' ratios."""
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "bench_train.py"), "--quick", "--cases",
+                          "mamujoco:HalfCheetah/2x3:rmco:8", "--repeats", "2", "--baseline", ROOT],
+                         capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [line.split("|")[1].strip() for line in out.stdout.splitlines() if line.startswith("| mamujoco:")]
+    case = "mamujoco:HalfCheetah/2x3:rmco:8"
+    assert rows == [case, f"{case} ({ROOT})"] * 2
+    ratios = [line for line in out.stdout.splitlines() if line.startswith(f"{case} against {ROOT}")]
+    assert len(ratios) == 1 and "median of 2 rounds" in ratios[0]
