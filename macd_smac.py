@@ -417,19 +417,24 @@ class WorldModel(nn.Module):
         return (torch.zeros(batch, self.n_agents, self.deter_dim, device=device),
                 torch.zeros(batch, self.n_agents, self.groups * self.classes, device=device))
 
-    def logits(self, raw):
-        """(..., S*C) -> (..., S, C) log-probabilities with 1% unimix (DreamerV3)."""
+    def probs(self, raw):
+        """(..., S*C) -> (..., S, C) probabilities of the latent categoricals with 1% unimix (DreamerV3)."""
         probs = torch.softmax(raw.float().unflatten(-1, (self.groups, self.classes)), -1)
-        return torch.log((1 - self.unimix) * probs + self.unimix / self.classes)
+        return (1 - self.unimix) * probs + self.unimix / self.classes
 
-    def sample(self, logits, uniform=None):
-        """One-hot Gumbel-max sample, straight-through gradients where gradients are recorded. `uniform` (the shape
-        of logits or one that broadcasts to it) lets branches share their randomness."""
-        uniform = torch.rand_like(logits) if uniform is None else uniform
-        gumbel = -torch.log(-torch.log(uniform.clamp(1e-20, 1 - 1e-7)))
-        onehot = torch.zeros_like(logits).scatter_(-1, (logits + gumbel).argmax(-1, keepdim=True), 1.0)
+    def logits(self, raw):
+        """Their log-probabilities, for the KL terms of Eq. 6."""
+        return self.probs(raw).log()
+
+    def sample(self, probs, uniform=None):
+        """One-hot sample of each of the S groups by inverse CDF: the first class whose cumulative probability
+        reaches one uniform number (C times fewer random numbers than Gumbel-max, and no logarithms; the clamp catches
+        a cumulative sum that rounds below 1). Straight-through gradients where gradients are recorded. `uniform`
+        (..., S), or a shape that broadcasts to it, lets branches share their randomness."""
+        uniform = torch.rand(probs.shape[:-1], device=probs.device) if uniform is None else uniform
+        index = (probs.cumsum(-1) < uniform.unsqueeze(-1)).sum(-1, keepdim=True).clamp(max=self.classes - 1)
+        onehot = torch.zeros_like(probs).scatter_(-1, index, 1.0)
         if torch.is_grad_enabled():
-            probs = logits.exp()
             onehot = onehot + probs - probs.detach()
         return onehot.flatten(-2)
 
@@ -441,14 +446,14 @@ class WorldModel(nn.Module):
     def img_step(self, h, z, a, uniform=None):
         """One imagined step: the recurrent model, then the transition predictor z_{i,t} ~ p(z | h_{i,t})."""
         h = self.recurrent(h, z, a)
-        return h, self.sample(self.logits(self.prior_net(h)), uniform)
+        return h, self.sample(self.probs(self.prior_net(h)), uniform)
 
     def obs_step(self, h, z, a, embed, first):
         """One posterior step on real data; h, z, a are zeroed where an episode starts (first = 1)."""
         keep = (1.0 - first).view(-1, 1, 1)
         h = self.recurrent(h * keep, z * keep, a * keep)
-        post = self.logits(self.post_net(torch.cat([h, embed], -1)))  # representation model q(z | h, o)
-        return h, self.sample(post), post
+        post = self.probs(self.post_net(torch.cat([h, embed], -1)))  # representation model q(z | h, o)
+        return h, self.sample(post), post.log()
 
     def embed(self, obs):
         return per_agent(self.encoder, symlog(obs))
@@ -604,7 +609,7 @@ def counterfactual_q(wm: WorldModel, actor: Actor, critic: Critic, h, z, first, 
     q = torch.zeros(B, K, device=first.device)
     disc = torch.ones_like(q)
     for k in range(max(cf_horizon, 1)):  # H_c = 0: one transition, then the critic alone
-        uniform = torch.rand(B, 1, N, wm.groups, wm.classes, device=first.device)  # (B, 1, ...): one per start state
+        uniform = torch.rand(B, 1, N, wm.groups, device=first.device)  # (B, 1, ...): one per start state
         h, z = wm.img_step(h, z, act, uniform)
         if k < cf_horizon:
             r, c = wm.reward_cont(h, z)

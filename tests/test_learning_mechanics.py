@@ -192,7 +192,7 @@ def test_counterfactual_branches_share_every_random_number(module):
         if module is macd_smac:
             torch.nn.init.normal_(wm.avail_head[-1].weight, std=1.0)  # imagined availability is random
     h = torch.randn(16, N, wm.deter_dim)
-    z = wm.sample(wm.logits(torch.randn(16, N, S)))
+    z = wm.sample(wm.probs(torch.randn(16, N, S)))
     a = torch.zeros(16, N, wm.comm.embed[0].in_features - S - N)
     first = module.coalition_actions(a, module.macd_coalitions(N)[0], 0.0)  # three branches, all the same
     q1, q2 = (module.counterfactual_q(wm, learner.actor, learner.slow_critic, h, z, first, 4, 0.99) for _ in range(2))
@@ -208,7 +208,7 @@ def test_smac_imagination_starts_from_the_real_available_actions():
         wm.avail_head[-1].weight.zero_()
         wm.avail_head[-1].bias.fill_(8.0)
         wm.avail_head[-1].bias[0] = -8.0
-    h, z = torch.randn(200, 2, wm.deter_dim), wm.sample(wm.logits(torch.randn(200, 2, 16)))
+    h, z = torch.randn(200, 2, wm.deter_dim), wm.sample(wm.probs(torch.randn(200, 2, 16)))
     real = torch.zeros(200, 2, 3, dtype=torch.bool)
     real[..., 0] = True  # the real mask: only action 0
     traj = macd_smac.imagine(wm, learner.actor, h, z, 3, real)
@@ -222,7 +222,7 @@ def test_smac_imagined_availability_is_sampled_not_thresholded():
     with torch.no_grad():  # probability sigmoid(-1) = 0.27 for action 2, action 0 the likeliest (always kept)
         wm.avail_head[-1].weight.zero_()
         wm.avail_head[-1].bias.copy_(torch.tensor([3.0, -8.0, -1.0]))
-    h, z = torch.randn(4000, 2, wm.deter_dim), wm.sample(wm.logits(torch.randn(4000, 2, 16)))
+    h, z = torch.randn(4000, 2, wm.deter_dim), wm.sample(wm.probs(torch.randn(4000, 2, 16)))
     avail = wm.avail(h, z).float().mean((0, 1))
     assert avail[0] == 1.0 and avail[1] < 0.01 and avail[2] == pytest.approx(1 / (1 + math.e), abs=0.02)
 
@@ -317,7 +317,7 @@ def test_counterfactual_q_is_one_plain_rollout_per_branch(module):
         for head in (wm.reward_head, critic.head):  # not the zero init: Q of order 1
             torch.nn.init.normal_(head[-1].weight, std=0.3)
         h = torch.randn(B, N, wm.deter_dim)
-        z = wm.sample(wm.logits(torch.randn(B, N, S)))
+        z = wm.sample(wm.probs(torch.randn(B, N, S)))
         A = wm.comm.embed[0].in_features - S - N
         a = torch.eye(A)[torch.randint(0, A, (B, N))] if module is macd_smac else torch.rand(B, N, A) * 2 - 1
         first = module.coalition_actions(a, module.macd_coalitions(N)[0], 0.0)  # (B, N + 1, N, A)
@@ -326,7 +326,7 @@ def test_counterfactual_q_is_one_plain_rollout_per_branch(module):
     torch.manual_seed(3)  # the same draws in the same order: per step latents, then the actions' (and availability's)
     draws = []
     for k in range(hc):
-        draws.append([torch.rand(B, N, wm.groups, wm.classes)])
+        draws.append([torch.rand(B, N, wm.groups)])
         if k + 1 < hc:
             draws[-1] += [torch.rand(B, N, A) for _ in range(2)] if module is macd_smac else [torch.randn(B, N, A)]
     with torch.no_grad():
@@ -342,3 +342,24 @@ def test_counterfactual_q_is_one_plain_rollout_per_branch(module):
                            else actor.sample(x, draws[k][1])[0])
             assert torch.allclose(q[:, branch], ret + disc * critic.value(hb, zb), atol=1e-4)
         assert q.std() > 0.1
+
+
+@pytest.mark.parametrize("module", [macd_mamujoco, macd_smac])
+def test_latent_samples_follow_the_categorical(module):
+    """The inverse-CDF sampler draws each group's class with its probability (unimix included): frequencies of
+    200k draws within 5 standard errors of p, one group at a time, with uniform numbers shared as the branches
+    share them."""
+    learner, _, _ = setup(module)
+    wm = learner.wm
+    torch.manual_seed(0)
+    raw = torch.randn(1, 1, wm.groups * wm.classes) * 3  # peaked groups: some classes near the unimix floor
+    p = wm.probs(raw)[0, 0]  # (S, C)
+    with torch.no_grad():
+        z = wm.sample(wm.probs(raw.expand(200_000, 1, -1))).unflatten(-1, (wm.groups, wm.classes))[:, 0]
+    assert torch.equal(z.sum(-1), torch.ones(200_000, wm.groups))  # one class per group
+    se = (p * (1 - p) / 200_000).sqrt()
+    assert ((z.mean(0) - p).abs() <= 5 * se + 1e-6).all()
+    u = torch.rand(7, 1, 1, wm.groups)  # one number per start state and group, broadcast over 3 branches
+    with torch.no_grad():
+        zb = wm.sample(wm.probs(raw.expand(7, 3, 1, -1)), u)
+    assert torch.equal(zb[:, 0], zb[:, 1]) and torch.equal(zb[:, 0], zb[:, 2])

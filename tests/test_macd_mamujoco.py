@@ -337,7 +337,7 @@ def test_every_rule_on_a_real_model_without_action_effects_is_zero(credit):
         learner.wm.comm.embed[0].weight[:, S:S + env.act_dim] = 0
         for head in (learner.wm.reward_head, learner.slow_critic.head):  # not the zero init: Q of order 1
             nn.init.normal_(head[-1].weight, std=0.3)
-    d = dict(h=torch.randn(16, 2, args.deter_dim), z=learner.wm.sample(learner.wm.logits(torch.randn(16, 2, S))),
+    d = dict(h=torch.randn(16, 2, args.deter_dim), z=learner.wm.sample(learner.wm.probs(torch.randn(16, 2, S))),
              a=torch.rand(16, 2, 3) * 2 - 1, target=torch.randn(16))
     adv, rollouts = learner.advantages(d)
     assert adv.shape == (16, 2) and rollouts == 16 * {"macd": 3, "rmco": 0, "coma": 7, "shapley": 4}[credit]

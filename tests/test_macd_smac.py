@@ -230,7 +230,7 @@ def test_predicted_unavailable_actions_are_never_imagined(env_3m):
         last.bias.fill_(30.0)
         last.bias[[0, 1, 5]] = -30.0  # probability 1e-13: sampled, never available
     h = torch.randn(64, 3, args.deter_dim)
-    z = learner.wm.sample(learner.wm.logits(torch.randn(64, 3, 16)))
+    z = learner.wm.sample(learner.wm.probs(torch.randn(64, 3, 16)))
     start = torch.ones(64, 3, 8, dtype=torch.bool)
     start[..., [0, 1, 5]] = False  # the real mask at the start states says the same
     traj = imagine(learner.wm, learner.actor, h, z, 6, start)
