@@ -1,6 +1,7 @@
-# The continuous known-answer grid at N = 4, MACD, rerun with the rollout speed-ups (per-agent id bias, written-out
-# attention, counterfactual random numbers broadcast over the branches): the same numbers to float rounding, so the
-# same learning within seed noise is expected (compare with targets/, seeds 1-5).
+# The continuous known-answer grid at N = 4, MACD, rerun with the rollout speed-ups (per-agent id bias,
+# written-out Transformer layers, counterfactual random numbers broadcast over the branches, latents sampled by
+# inverse CDF): the same distributions, a different random stream, so the same learning within seed noise is
+# expected (compare with targets/, seeds 1-5).
 # Run: python benchmark.py --grid results/known_answer/speedups_targets.yaml --results-dir results/known_answer --max-concurrent 2 --cpus-per-run 1
 name: speedups_targets
 script: macd_mamujoco
