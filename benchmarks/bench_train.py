@@ -5,7 +5,8 @@ matrix-multiply peak, in one run.
     python benchmarks/bench_train.py --quick         # a smoke test of the harness, under 2 minutes
     python benchmarks/bench_train.py --precision bf16 --cases mamujoco:HalfCheetah/2x3:macd:8
     python benchmarks/bench_train.py --cuda          # on the GPU, against the GPU's matrix-multiply peak
-    python benchmarks/bench_train.py --baseline ../macd-e46c9f2 --cases mamujoco:HalfCheetah/2x3:macd:8
+    python benchmarks/bench_train.py --baseline ../macd-e46c9f2 --repeats 3 --cases mamujoco:HalfCheetah/2x3:macd:8
+    python benchmarks/bench_train.py --flags="--hidden-dim 128 --imag-batch-size 4" --cases smac:2s3z:macd:8
 
 A case is script:environment:credit:H_c (environment: scenario/agent_conf or a SMAX map). Each case runs in its own
 process (so that its peak memory is its own): it fills the replay buffer with real random-action steps, measures
@@ -18,6 +19,7 @@ of the estimate are printed with it. Ratios between cases are measured in the sa
 import json
 import os
 import resource
+import shlex
 import subprocess
 import sys
 import time
@@ -57,6 +59,9 @@ class Bench:
     """world-model updates measured (scaled to the script's --model-epochs)"""
     collect_steps: int = 300
     """env steps of the measured data collection with the policy"""
+    flags: str = ""
+    """the scripts' flags on top of their defaults, for every case: what a grid's configuration costs, e.g.
+    --flags="--hidden-dim 128 --imag-batch-size 4" (the iteration is scaled to their schedule)"""
     compare_precision: bool = False
     """instead of the cases: bf16 against fp32 advantages on the same imagined states and random numbers"""
     baseline: tuple[str, ...] = ()
@@ -105,7 +110,7 @@ def measure(bench: Bench, case: str) -> dict:
     script, env_name, credit, hc = case.split(":")
     discrete = script == "smac"
     macd = __import__(f"macd_{script}")
-    defaults = macd.Args()
+    defaults = tyro.cli(macd.Args, args=shlex.split(bench.flags))
     if discrete:
         defaults = replace(defaults, map_name=env_name)
         macd.check_args(defaults)  # sets the map's Table 1 budget
@@ -228,7 +233,8 @@ def main(bench: Bench):
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     runs = {code: {case: [] for case in bench.cases} for code in [None, *bench.baseline]}  # code -> case -> rounds
     flags = ["--precision", bench.precision, "--imag-batch-size", str(bench.imag_batch_size), "--model-updates",
-             str(bench.model_updates), "--collect-steps", str(bench.collect_steps)] + ["--cuda"] * bench.cuda
+             str(bench.model_updates), "--collect-steps", str(bench.collect_steps), f"--flags={bench.flags}",
+             *["--cuda"] * bench.cuda]
     order = [(case, code) for case in bench.cases for _ in range(bench.repeats) for code in runs]
     for case, code in order:  # a case with this checkout's code, then (with --baseline) with the others', per round
         command = [sys.executable, __file__, "--case", case, *flags] + ["--code", code] * bool(code)
@@ -252,9 +258,9 @@ def main(bench: Bench):
             pairs = list(zip(runs[code][case], runs[None][case]))  # (baseline, this checkout) of each round
             faster = sorted(sum(old["iteration_s"].values()) / sum(new["iteration_s"].values()) for old, new in pairs)
             credit = sorted(old["credit_ms"] / new["credit_ms"] for old, new in pairs)
-            print(f"{case} against {code}: this checkout's default iteration {median(faster):.2f}x faster, credit phase "
-                  f"{median(credit):.2f}x (median of {len(pairs)} rounds; range {faster[0]:.2f}-{faster[-1]:.2f}x and "
-                  f"{credit[0]:.2f}-{credit[-1]:.2f}x)")
+            print(f"{case} against {code}: this checkout's default iteration {median(faster):.2f}x faster, credit "
+                  f"phase {median(credit):.2f}x (median of {len(pairs)} rounds; range {faster[0]:.2f}-"
+                  f"{faster[-1]:.2f}x and {credit[0]:.2f}-{credit[-1]:.2f}x)")
     # below: the fastest round of each case (the least disturbed by the machine)
     results = {case: min(rs, key=lambda r: sum(r["iteration_s"].values())) for case, rs in runs[None].items()}
     one, twenty = "mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:20"
