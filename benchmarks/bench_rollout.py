@@ -78,8 +78,8 @@ def parts():
         noise = -torch.log(-torch.log(torch.rand_like(logits).clamp(1e-20, 1 - 1e-7)))
         return torch.zeros_like(logits).scatter_(-1, (logits + noise).argmax(-1, keepdim=True), 1.0)
 
-    def inverse_cdf(raw, probs=None):  # the present one: one uniform number per group
-        probs = mixed(raw) if probs is None else probs
+    def inverse_cdf(raw):  # the present one: one uniform number per group
+        probs = mixed(raw)
         u = torch.rand(probs.shape[:-1])
         index = (probs.cumsum(-1) < u.unsqueeze(-1)).sum(-1, keepdim=True).clamp(max=C - 1)
         return torch.zeros_like(probs).scatter_(-1, index, 1.0)
@@ -95,9 +95,7 @@ def parts():
         for name, rows in (("HalfCheetah 2x3", 1536 * 2), ("SMAX 2s3z", 1536 * 5)):
             raw = torch.randn(rows, S * C)
             old, new = best_of(lambda: gumbel_max(raw), 20), best_of(lambda: inverse_cdf(raw), 20)
-            via_log = best_of(lambda: inverse_cdf(raw, mixed(raw).log().exp()), 20)
-            print(f"{name}: latent sample, Gumbel-max {1e3 * old:.1f} ms, inverse CDF {1e3 * new:.1f} ms "
-                  f"({old / new:.1f}x; from log-probabilities, with an exp: {1e3 * via_log:.1f} ms)")
+            print(f"{name}: latent sample, Gumbel-max {1e3 * old:.1f} ms, inverse CDF {1e3 * new:.1f} ms")
         for n in (2, 5):
             q, k, v = (torch.randn(1536, n, 8, 32) for _ in range(3))
             old, new = best_of(lambda: pairwise(q, k, v), 20), best_of(lambda: sdpa(q, k, v).contiguous(), 20)
