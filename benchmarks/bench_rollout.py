@@ -1,10 +1,12 @@
 """Eq. 9's batched rollout alone, in seconds where bench_train.py takes minutes: one chunk of --cf-batch-size (1536)
 branch rollouts of H_c = 8 steps at the default network sizes, HalfCheetah 2x3 and SMAX 2s3z, timed for this
 checkout's scripts and (--baseline) other checkouts' in interleaved rounds, each case in a fresh process, best of 3
-calls after a warm-up. --parts times the latent sampler and the attention alone in their former and present forms.
+calls after a warm-up. --parts times the latent sampler and the attention alone in their former and present forms;
+--profile prints where a chunk's time goes, operator by operator.
 
     python benchmarks/bench_rollout.py --baseline ../macd-e46c9f2 --rounds 3
     python benchmarks/bench_rollout.py --parts
+    python benchmarks/bench_rollout.py --profile
 """
 import json
 import math
@@ -30,6 +32,8 @@ class Bench:
     """rounds of every case and checkout; the ratios are taken within a round"""
     parts: bool = False
     """instead: the latent sampler and the attention alone, former against present form"""
+    profile: bool = False
+    """instead: torch's operator profile of one chunk of each case, this checkout's scripts"""
     case: str | None = None
     """(internal) time this case and print seconds per chunk as JSON"""
     code: str | None = None
@@ -46,7 +50,7 @@ def best_of(fn, calls: int = 3) -> float:
     return min(times)
 
 
-def chunk_seconds(case: str, code: str) -> float:
+def chunk_seconds(case: str, code: str, profile: bool = False) -> float:
     sys.path.insert(0, os.path.abspath(code))
     script, env_name = case.split(":")
     macd = __import__(f"macd_{script}")
@@ -61,8 +65,17 @@ def chunk_seconds(case: str, code: str) -> float:
         a = (torch.eye(A)[torch.randint(0, A, (B, N))] if script == "smac" else torch.rand(B, N, A) * 2 - 1)
         h, z = learner.wm.img_step(*learner.wm.initial(B, "cpu"), a)  # a latent sample, whatever its sampler
         first = macd.coalition_actions(a, macd.macd_coalitions(N)[0], learner.default_action)
-        return best_of(lambda: macd.counterfactual_q(learner.wm, learner.actor, learner.slow_critic, h, z, first,
-                                                     args.cf_horizon, args.gamma))
+
+        def chunk():
+            return macd.counterfactual_q(learner.wm, learner.actor, learner.slow_critic, h, z, first, args.cf_horizon,
+                                         args.gamma)
+
+        seconds = best_of(chunk)
+        if profile:
+            with torch.profiler.profile() as prof:
+                chunk()
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12), file=sys.stderr)
+        return seconds
 
 
 def parts():
@@ -105,11 +118,17 @@ def parts():
 
 def main(bench: Bench):
     if bench.case:
-        print(json.dumps(chunk_seconds(bench.case, bench.code)))
+        print(json.dumps(chunk_seconds(bench.case, bench.code, bench.profile)))
         return
     if bench.parts:
         return parts()
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if bench.profile:
+        for case in CASES:
+            print(case)
+            subprocess.run([sys.executable, __file__, "--case", case, "--code", root, "--profile"], stdout=sys.stdout,
+                           stderr=sys.stdout)
+        return
     codes = [root, *bench.baseline]
     seconds = {(case, code): [] for case in CASES for code in codes}
     for _ in range(bench.rounds):

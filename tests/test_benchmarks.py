@@ -82,3 +82,15 @@ def test_bench_train_flags_set_the_measured_configuration_and_its_schedule():
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["iteration_s"]["model"] == pytest.approx(7 * r["model_update_ms"] / 1000)
     assert r["iteration_s"]["credit"] == pytest.approx(3 * 2 * r["credit_ms"] / 1000)
+
+
+def test_bench_rollout_times_one_chunk_and_the_parts():
+    """bench_rollout.py's smoke test: one HalfCheetah chunk of this checkout (seconds, as JSON), and --parts' lines."""
+    script = os.path.join(ROOT, "benchmarks", "bench_rollout.py")
+    out = subprocess.run([sys.executable, script, "--case", "mamujoco:HalfCheetah/2x3", "--code", ROOT],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert json.loads(out.stdout.strip().splitlines()[-1]) > 0
+    out = subprocess.run([sys.executable, script, "--parts"], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.count("latent sample, Gumbel-max") == 2 and out.stdout.count("scaled_dot_product_attention") == 2
