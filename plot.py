@@ -7,13 +7,18 @@ Each run directory holds args.json and metrics.jsonl as the scripts write them. 
 the --group-by flags in their args.json; within a group each run is interpolated linearly onto a common grid of env
 steps (where all of the group's runs have data), and the band is the 95% Student-t interval of the mean over the
 runs. Prints one line per group: runs, and the mean and interval at the last common step (with --window W: of each
-run's mean over its own points in the last W env steps of that range). With --metric state_error,
+run's mean over its own points in the last W env steps of that range). Beside them, the robust statistics of
+Agarwal et al. (2021, rliable) over the same per-run scores: each group's interquartile mean with its 95% stratified-
+bootstrap interval, and for each pair of groups the probability of improvement P(X > Y), the chance that a run of X
+scores above a run of Y (ties count half), with its bootstrap interval. With --metric state_error,
 the curves are each run's state_error.csv (Fig. 5b: global-state error against the imagination horizon).
 """
+import itertools
 import json
 import math
 import os
 import sys
+import warnings
 from dataclasses import dataclass, field
 from typing import Annotated
 
@@ -47,6 +52,8 @@ class Plot:
     window: float = 0
     """the printed summary per run: the mean of its points in the last this many env steps of the common range, a
     steadier final score than one evaluation (0: the curve's value at the last common step)"""
+    bootstrap_reps: int = 10000
+    """resamples of the stratified bootstrap behind the robust statistics (rliable's default: 50000)"""
 
 
 def read_run(run_dir: str, metric: str):
@@ -81,6 +88,31 @@ def mean_and_ci(curves: np.ndarray):
     return curves.mean(0), t * curves.std(0, ddof=1) / math.sqrt(n)
 
 
+def robust_statistics(finals: dict[str, np.ndarray], reps: int) -> list[str]:
+    """rliable on the per-run scores of the groups with two runs or more: the interquartile mean (the mean of the
+    middle 50% of the runs) and the probability of improvement, each with its 95% stratified-bootstrap interval
+    (percentile method, fixed generator: the same numbers on every call). Each pair is written with the group of the
+    higher mean first; P(Y > X) = 1 - P(X > Y)."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)  # arch's, on rliable's own call
+    scores = {label: v[:, None] for label, v in finals.items() if len(v) > 1}  # (runs, 1 task)
+    iqm, iqm_ci = rly.get_interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
+                                             random_state=np.random.RandomState(0))
+    lines = [f"{label}: IQM {iqm[label][0]:.4g} [{iqm_ci[label][0, 0]:.4g}, {iqm_ci[label][1, 0]:.4g}]"
+             for label in scores]
+    pairs = {(x, y) if scores[x].mean() >= scores[y].mean() else (y, x): None
+             for x, y in itertools.combinations(scores, 2)}
+    poi, poi_ci = rly.get_interval_estimates({pair: [scores[pair[0]], scores[pair[1]]] for pair in pairs},
+                                             metrics.probability_of_improvement, reps=reps,
+                                             random_state=np.random.RandomState(0))
+    for x, y in pairs:
+        lo, hi = poi_ci[x, y].ravel()
+        lines.append(f"P({x} > {y}) = {poi[x, y]:.2f} [{lo:.2f}, {hi:.2f}]")
+    return lines
+
+
 def main(p: Plot) -> None:
     groups = {}
     for run_dir in p.runs:
@@ -108,25 +140,30 @@ def main(p: Plot) -> None:
     xlabel = "imagination horizon" if p.metric in STATE_ERROR else "env steps"
     ylabel = {"state_error": "global-state MSE", "state_error_nmse": "global-state MSE / state variance"}.get(
         p.metric, p.metric)
+    finals = {}  # group -> the per-run scores summarised above
     for label, runs in sorted(groups.items()):
         lo, hi = max(s[0] for s, _ in runs), min(s[-1] for s, _ in runs)
         grid = np.linspace(lo, hi, p.points) if hi > lo else np.array([hi])
-        mean, ci = mean_and_ci(np.stack([np.interp(grid, s, v) for s, v in runs]))
+        curves = np.stack([np.interp(grid, s, v) for s, v in runs])
+        mean, ci = mean_and_ci(curves)
         ax.plot(grid, mean, label=f"{label} ({len(runs)})")
         ax.fill_between(grid, mean - ci, mean + ci, alpha=0.25)
-        where = f"at {xlabel} {int(grid[-1])}"
+        where, finals[label] = f"at {xlabel} {int(grid[-1])}", curves[:, -1]
         if p.window:
             where = f"mean over {xlabel} {int(hi - p.window)}-{int(hi)}"
             inside = [v[(s >= hi - p.window) & (s <= hi)] for s, v in runs]
             if min(map(len, inside)) == 0:
                 raise ValueError(f"--window {p.window:g}: a run of {label} has no point in {where}")
-            mean, ci = mean_and_ci(np.array([[x.mean()] for x in inside]))
-        interval = f" +- {ci[-1]:.4g}" if len(runs) > 1 else " (one run: no interval)"
-        print(f"{label}: {len(runs)} runs, {p.metric} {where}: {mean[-1]:.4g}{interval}")
+            finals[label] = np.array([x.mean() for x in inside])
+        (m,), (c,) = mean_and_ci(finals[label][:, None])
+        interval = f" +- {c:.4g}" if len(runs) > 1 else " (one run: no interval)"
+        print(f"{label}: {len(runs)} runs, {p.metric} {where}: {m:.4g}{interval}")
         for x in p.at:
             (m,), (c,) = mean_and_ci(np.stack([np.interp([x], s, v) for s, v in runs]))
             interval = f" +- {c:.4g}" if len(runs) > 1 else ""
             print(f"{label}: {len(runs)} runs, {p.metric} at {xlabel} {x:g}: {m:.4g}{interval}")
+    for line in robust_statistics(finals, p.bootstrap_reps):
+        print(line)
     ax.set(xlabel=xlabel, ylabel=ylabel, title=p.title or p.metric)
     ax.legend()
     fig.tight_layout()

@@ -641,6 +641,31 @@ def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
     assert "exp_name=x: 2 runs, state_error_nmse at imagination horizon 2: 2 +- 6.353" in out.stdout
 
 
+def test_plot_robust_statistics_by_hand(tmp_path):
+    """IQM and probability of improvement (rliable) beside the mean, on final scores chosen so that they disagree
+    with it: MACD 0, 1, 2, 3, 10 (mean 3.2, IQM mean(1, 2, 3) = 2) against RMCO 1.5, 2.5, 3.5, 4.5 (mean 3, IQM
+    mean(2.5, 3.5) = 3); P(MACD > RMCO) counts the pairs a MACD run wins: 0 + 0 + 1 + 2 + 4 of 20 = 0.35."""
+    dirs = []
+    for credit, finals in (("macd", [0, 1, 2, 3, 10]), ("rmco", [1.5, 2.5, 3.5, 4.5])):
+        for seed, v in enumerate(finals):
+            run_dir = tmp_path / f"{credit}{seed}"
+            run_dir.mkdir()
+            (run_dir / "args.json").write_text(json.dumps({"seed": seed, "credit": credit}))
+            (run_dir / "metrics.jsonl").write_text(json.dumps({"global_step": 10, "m": v}) + "\n")
+            dirs.append(str(run_dir))
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), *dirs, "--metric", "m", "--group-by",
+                          "credit", "--bootstrap-reps", "500", "--out", str(tmp_path / "p.png")],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert "credit=macd: 5 runs, m at env steps 10: 3.2 +- " in out.stdout
+    stats = {line.split(" [")[0]: [float(x) for x in line.split(" [")[1].rstrip("]").split(", ")] for line in lines
+             if " [" in line}
+    assert set(stats) == {"credit=macd: IQM 2", "credit=rmco: IQM 3", "P(credit=macd > credit=rmco) = 0.35"}
+    for (lo, hi), point in zip(stats.values(), (2, 3, 0.35)):
+        assert lo <= point <= hi
+
+
 def test_plot_keeps_the_latest_launch_of_steps_a_resume_redid(tmp_path):
     """A run killed after its last checkpoint redoes those steps when resumed: metrics.jsonl then holds steps 0, 10,
     20, 10, 20 (appended, never truncated), and the curve is 0, 10', 20' (increasing, the resumed launch's values)."""
