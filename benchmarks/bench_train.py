@@ -168,8 +168,10 @@ def measure(bench: Bench, case: str) -> dict:
         sync(device)
     scale = defaults.imag_batch_size / args.imag_batch_size
     per_update = times["model"] / args.model_epochs
+    # --cf-every imag-epoch computes Eq. 9 once per imagination epoch (older checkouts lack the flag: every PPO epoch)
+    credit_epochs = 1 if getattr(defaults, "cf_every", "ppo-epoch") == "imag-epoch" else defaults.ppo_epochs
     iteration = {"model": defaults.model_epochs * per_update, "imagination": defaults.imag_epochs * scale
-                 * times["imagination"], "credit": defaults.imag_epochs * defaults.ppo_epochs * scale * times["credit"],
+                 * times["imagination"], "credit": defaults.imag_epochs * credit_epochs * scale * times["credit"],
                  "ppo": defaults.imag_epochs * defaults.ppo_epochs * scale * times["ppo"]}
     bytes_per_step = sum(v[0].nbytes for v in replay.data.values())
     return {"case": case, "N": env.n_agents, "collect_sps": collect_sps, "model_update_ms": 1000 * per_update,
@@ -252,7 +254,7 @@ def main(bench: Bench):
               f"{it['ppo']:.0f}) | {r['peak_rss_gb']:.2f} | {r['replay_bytes_per_step']} |", flush=True)
     print(f"measured per case: {bench.model_updates} world-model updates, {bench.imag_batch_size} replayed sequences; "
           "default iteration = model_epochs updates + imag_epochs x (imagination + ppo_epochs x (credit + PPO)) at "
-          "each script's default imagination batch")
+          "each script's default imagination batch (credit once per imagination epoch with --cf-every imag-epoch)")
     for code in bench.baseline:
         for case in bench.cases:
             pairs = list(zip(runs[code][case], runs[None][case]))  # (baseline, this checkout) of each round

@@ -70,10 +70,11 @@ def test_bench_train_repeats_interleave_the_checkouts_and_take_ratios_within_rou
 
 
 def test_bench_train_flags_set_the_measured_configuration_and_its_schedule():
-    """--flags reach the script's Args: the iteration is scaled to the flags' schedule (7 model updates, 3 x 2 credit
-    phases; the defaults are 100 and 5 x 5), at the small networks they ask for."""
+    """--flags reach the script's Args: the iteration is scaled to the flags' schedule (7 model updates, 3 x 2 PPO
+    phases, and with --cf-every imag-epoch 3 credit phases; the defaults are 100, 5 x 5 and 5 x 5), at the small
+    networks they ask for."""
     flags = "--hidden-dim 16 --deter-dim 16 --stoch-groups 4 --stoch-classes 4 --heads 2 --ff-dim 32 " \
-            "--model-epochs 7 --imag-epochs 3 --ppo-epochs 2 --imag-batch-size 1"
+            "--model-epochs 7 --imag-epochs 3 --ppo-epochs 2 --imag-batch-size 1 --cf-every imag-epoch"
     out = subprocess.run([sys.executable, os.path.join(ROOT, "benchmarks", "bench_train.py"), "--case",
                           "mamujoco:HalfCheetah/2x3:macd:2", f"--flags={flags}", "--model-updates", "2",
                           "--imag-batch-size", "1", "--collect-steps", "10"], capture_output=True, text=True,
@@ -81,7 +82,8 @@ def test_bench_train_flags_set_the_measured_configuration_and_its_schedule():
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["iteration_s"]["model"] == pytest.approx(7 * r["model_update_ms"] / 1000)
-    assert r["iteration_s"]["credit"] == pytest.approx(3 * 2 * r["credit_ms"] / 1000)
+    assert r["iteration_s"]["credit"] == pytest.approx(3 * r["credit_ms"] / 1000)
+    assert r["iteration_s"]["ppo"] == pytest.approx(3 * 2 * r["ppo_ms"] / 1000)
 
 
 def test_bench_rollout_times_one_chunk_and_the_parts():
