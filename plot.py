@@ -102,8 +102,7 @@ def robust_statistics(finals: dict[str, np.ndarray], reps: int) -> list[str]:
                                              random_state=np.random.RandomState(0))
     lines = [f"{label}: IQM {iqm[label][0]:.4g} [{iqm_ci[label][0, 0]:.4g}, {iqm_ci[label][1, 0]:.4g}]"
              for label in scores]
-    pairs = {(x, y) if scores[x].mean() >= scores[y].mean() else (y, x): None
-             for x, y in itertools.combinations(scores, 2)}
+    pairs = [(x, y) if scores[x].mean() >= scores[y].mean() else (y, x) for x, y in itertools.combinations(scores, 2)]
     poi, poi_ci = rly.get_interval_estimates({pair: [scores[pair[0]], scores[pair[1]]] for pair in pairs},
                                              metrics.probability_of_improvement, reps=reps,
                                              random_state=np.random.RandomState(0))
