@@ -9,7 +9,8 @@ Every run is a subprocess of the script exactly as a user types it (nothing in t
 is retried --retries times (resuming from its checkpoint) and then reported with its last error lines; launching
 the same grid again skips the finished runs and resumes the unfinished ones. At the end, a table of the final
 metric per (env, variant), mean and 95% interval over seeds, plot.py's figures and a copy of the finished runs'
-metrics go to benchmarks/results/<grid>/ (--results-dir).
+metrics go to benchmarks/results/<grid>/ (--results-dir). A run whose copy there is marked finished (DONE) counts as
+finished even where runs/ is gone (a new machine, a committed results/ folder): it is skipped and stays in the table.
 A grid file (YAML or JSON) has the same keys as the flags: script, env_ids, variants ({flag: [values]}), seeds,
 extra, name.
 """
@@ -132,6 +133,16 @@ def run_directory(folder: str) -> str | None:
     return max(dirs, key=os.path.getmtime) if dirs else None
 
 
+def results_copy(g: Grid, name: str, run: dict) -> str:
+    """Where report() copies the run's small files: <results_dir>/<name>/runs/<run folder's name>/."""
+    return os.path.join(ROOT, g.results_dir, name, "runs", os.path.basename(run["folder"]))
+
+
+def finished(g: Grid, name: str, run: dict) -> bool:
+    """Whether the run has finished: its folder in runs/, or its copy in the results folder, holds DONE."""
+    return any(os.path.isfile(os.path.join(d, "DONE")) for d in (run["folder"], results_copy(g, name, run)))
+
+
 def attempt(run: dict, threads: int) -> tuple[int, str]:
     """One attempt of a run (in a Ray worker): resumes from the run's checkpoint when there is one. Returns the
     exit status and the last lines of its standard error."""
@@ -180,26 +191,29 @@ def launch(g: Grid, runs: list[dict]) -> list[dict]:
 
 def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
     """Under <results_dir>/<name>/: the table of final metrics, plot.py's figures, and the small files of every
-    finished run (args.json, command.txt, metrics.jsonl, eval_only.jsonl, state_error.csv; no checkpoints) in runs/."""
+    finished run (args.json, command.txt, metrics.jsonl, eval_only.jsonl, state_error.csv, DONE; no checkpoints) in
+    runs/. The table and figures hold every finished run, copied now or in an earlier report."""
     metric = g.metric or ("eval/win_rate" if g.script == "macd_smac" else "eval/episodic_return")
     out_dir = os.path.join(ROOT, g.results_dir, name)
-    finished = {}  # folder -> its copy of the run directory
+    copies = {}  # folder -> its copy of the run directory, for every finished run
     for run in runs:
-        run_dir = run_directory(run["folder"])
+        run_dir, copy = run_directory(run["folder"]), results_copy(g, name, run)
         if run_dir and os.path.isfile(os.path.join(run["folder"], "DONE")):
-            copy = finished[run["folder"]] = os.path.join(out_dir, "runs", os.path.basename(run["folder"]))
             os.makedirs(copy, exist_ok=True)
             for f in ("args.json", "command.txt", "metrics.jsonl", "eval_only.jsonl", "state_error.csv"):
                 if os.path.isfile(os.path.join(run_dir, f)):
                     shutil.copy(os.path.join(run_dir, f), copy)
+            shutil.copy(os.path.join(run["folder"], "DONE"), copy)
+        if finished(g, name, run):
+            copies[run["folder"]] = copy
     os.makedirs(out_dir, exist_ok=True)
     lines = [f"# {name}", "", f"`{metric}` at the end of each run: mean and 95% t interval over seeds.", "",
              "| env | variant | seeds | final | 95% CI |", "| --- | --- | --- | --- | --- |"]
     for (env_id, variant), group in itertools.groupby(runs, key=lambda r: (r["env"], r["variant"])):
         finals = []
         for run in group:
-            if run["folder"] in finished:
-                finals += list(plot.read_run(finished[run["folder"]], metric)[2][-1:])  # the last value, if any
+            if run["folder"] in copies:
+                finals += list(plot.read_run(copies[run["folder"]], metric)[2][-1:])  # the last value, if any
         if finals:
             mean, ci = plot.mean_and_ci(np.array(finals)[:, None])
             interval = f"{ci[0]:.3g}" if len(finals) > 1 else "one seed: none"
@@ -207,7 +221,7 @@ def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
         else:
             lines.append(f"| {env_id} | {variant} | 0 | | |")
     for env_id in dict.fromkeys(r["env"] for r in runs):
-        dirs = [finished[r["folder"]] for r in runs if r["env"] == env_id and r["folder"] in finished]
+        dirs = [copies[r["folder"]] for r in runs if r["env"] == env_id and r["folder"] in copies]
         if dirs:
             figure = os.path.join(out_dir, f"{env_id.replace('/', '-')}.png")
             try:
@@ -241,7 +255,7 @@ def main(g: Grid) -> int:
         g = replace(g, **spec)
     runs = plan(g)
     name = os.path.basename(os.path.dirname(runs[0]["folder"]))
-    done = [r for r in runs if os.path.isfile(os.path.join(r["folder"], "DONE"))]
+    done = [r for r in runs if finished(g, name, r)]
     print(f"grid {name}: {len(runs)} runs, {len(done)} finished already (skipped)", flush=True)
     failed = launch(g, [r for r in runs if r not in done]) if len(done) < len(runs) and not g.report_only else []
     report(g, name, runs, failed)

@@ -31,7 +31,7 @@ def test_grid_on_local_ray_table_retries_and_skips(tmp_path):
         assert os.path.isfile(os.path.join(results, "HalfCheetah-2x3.png"))
         copied = sorted(os.listdir(os.path.join(results, "runs")))  # the finished runs' metrics, no checkpoints
         assert len(copied) == 4 and all(sorted(os.listdir(os.path.join(results, "runs", c))) == [
-            "args.json", "command.txt", "metrics.jsonl"] for c in copied)
+            "DONE", "args.json", "command.txt", "metrics.jsonl"] for c in copied)
         folders = sorted(os.listdir(tmp_path / "runs" / name))
         assert len(folders) == 4 and all(os.path.isfile(tmp_path / "runs" / name / f / "DONE") for f in folders)
         # the same grid again: every run is skipped, nothing new is written
@@ -39,6 +39,11 @@ def test_grid_on_local_ray_table_retries_and_skips(tmp_path):
         assert again.returncode == 0 and "4 runs, 4 finished already (skipped)" in again.stdout
         assert all(len(os.listdir(tmp_path / "runs" / name / f)) == 2 for f in folders)  # DONE + one run directory
         assert "Ray" not in again.stderr  # nothing to launch: Ray is not even started
+        # a new machine: runs/ is gone, the results folder is kept; the copies' DONE still mark the runs finished
+        shutil.rmtree(tmp_path / "runs")
+        kept = grid(tmp_path, *flags)
+        assert kept.returncode == 0 and "4 runs, 4 finished already (skipped)" in kept.stdout
+        assert not (tmp_path / "runs").exists() and "| HalfCheetah/2x3 | credit-rmco | 2 |" in kept.stdout
         bad_flags = ["--name", name + "_bad", "--variants", "cf_horizon=2,-1", "--seeds", "1", "--retries", "1"]
         # --report-only: the table of what has finished (nothing yet), no launch
         report = grid(tmp_path, *bad_flags, "--report-only")
