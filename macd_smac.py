@@ -65,8 +65,9 @@ class Args:
     total_timesteps: int | None = None
     """environment steps of the whole run; default: the map's budget in Table 1, else 200000"""
     eval_interval: int = 10_000
-    """evaluate the greedy policy in a separate environment at the first episode end after every multiple of this
-    many env steps (0: never)"""
+    """evaluate the policy (sampled, then greedy actions) in a separate environment at the first episode end after
+    every multiple of this many env steps, or at the end of the run where no episode end follows the multiple
+    (0: never)"""
 
     eval_episodes: int = 32
     """battles per evaluation (32, as is usual on SMAC), with sampled actions and then as many with greedy ones"""
@@ -1041,7 +1042,8 @@ class Stopped(Exception):
 def work_left(args: Args, global_step: int, episode_length: float):
     """Env steps, training iterations and evaluations still to come after global_step, an episode end: training
     at episode ends from --learning-starts on (every --train-every steps, or every episode) but not after the
-    last one, evaluation at the first episode end after each multiple of --eval-interval."""
+    last one, an evaluation for each multiple of --eval-interval (at the first episode end after it, or at
+    the run's end)."""
     total, start = args.total_timesteps, max(global_step, args.learning_starts - 1)  # multiples in (start, total)
     if args.train_every:
         iterations = (total - 1) // args.train_every - start // args.train_every
@@ -1279,6 +1281,23 @@ if __name__ == "__main__":
                                   "rng": at["rng"], "replay": replay.state_dict(*at["replay"]),
                                   "counters": at["counters"], "episode_end_work": at["episode_end_work"]})
 
+    def evaluation_due():
+        """At the first episode end after every multiple of --eval-interval, and at --total-timesteps when the run
+        ends inside an episode (its final policy: the networks do not change within an episode)."""
+        every = args.eval_interval
+        return every and global_step // every > counters["last_eval"] // every
+
+    def evaluation():
+        """Evaluates the policy now; returns its logs and its video's path (None without --capture-video)."""
+        counters["last_eval"] = global_step
+        video = video_path(f"eval_{global_step}") if args.capture_video else None
+        with progress.timed("eval"):
+            return evaluate(eval_env, wm, actor, args.eval_episodes, device, video, progress.phase), video
+
+    def log_video(video):
+        if video and args.track:
+            wandb.log({"eval/video": wandb.Video(glob.glob(video + ".*")[0])}, step=global_step)
+
     def close():
         progress.bar.close()
         env.close()
@@ -1326,10 +1345,9 @@ if __name__ == "__main__":
         every, redo_episode_end, work_logs, video = args.train_every, False, [], None
         learn = ((not every or global_step // every > counters["last_train"] // every)
                  and args.learning_starts <= global_step < args.total_timesteps and replay.size >= args.seq_len)
-        every_eval = args.eval_interval
-        evaluation = every_eval and global_step // every_eval > counters["last_eval"] // every_eval
+        evaluate_now = evaluation_due()
         before = None  # with --save-model, what a stop during this work saves: the run before it
-        if args.save_model and (learn or evaluation):
+        if args.save_model and (learn or evaluate_now):
             before = boundary(episode_end_work=True)
             if learn:  # training changes the networks: keep them as they are now
                 before["learner"] = copy.deepcopy(learner.state_dict())
@@ -1343,11 +1361,9 @@ if __name__ == "__main__":
                     policy_logs = learner.train_policy(replay, rng, times)
                 work_logs.append(mean_logs(model_logs) | mean_logs(policy_logs)
                                  | {f"time/{k}_s": v for k, v in times.items()} | {"charts/ent_coef": learner.ent_coef})
-            if evaluation:
-                counters["last_eval"] = global_step
-                video = video_path(f"eval_{global_step}") if args.capture_video else None
-                with progress.timed("eval"):
-                    work_logs.append(evaluate(eval_env, wm, actor, args.eval_episodes, device, video, progress.phase))
+            if evaluate_now:
+                eval_logs, video = evaluation()
+                work_logs.append(eval_logs)
         except Stopped:  # the checkpoint (with --save-model) is the episode end before this work, which is redone
             at_boundary = before
             break
@@ -1357,8 +1373,7 @@ if __name__ == "__main__":
             sys.exit(f"error: stopped at env step {global_step}: {e}; checkpoint written to {run_dir}")
         for metrics in work_logs:
             log(global_step, metrics)
-        if video and args.track:
-            wandb.log({"eval/video": wandb.Video(glob.glob(video + ".*")[0])}, step=global_step)
+        log_video(video)
         interval = args.checkpoint_interval
         due = args.save_model and (global_step == args.total_timesteps
                                    or interval and global_step // interval > counters["last_checkpoint"] // interval)
@@ -1370,6 +1385,13 @@ if __name__ == "__main__":
             saved = at_boundary
     if args.save_model and at_boundary is not saved:  # at the end, or when stopped: the last episode end
         save(at_boundary)
+    if not progress.stop and evaluation_due():  # the run ended inside an episode: evaluate its final policy
+        try:
+            eval_logs, video = evaluation()
+            log(global_step, eval_logs)
+            log_video(video)
+        except Stopped:  # the checkpoint is the last episode end, from which a resumed run redoes this evaluation
+            pass
     if args.state_error_episodes and not progress.stop:
         write_state_error(run_dir, *state_error(eval_env, wm, actor, args, rng, device), args.world_model.upper())
     close()

@@ -400,8 +400,11 @@ def run_script(tmp_path, *flags):
                            str(tmp_path / "runs"), *flags], capture_output=True, text=True, cwd=ROOT, timeout=600, env=env)
 
 
-@pytest.mark.parametrize("extra", [["--cf-horizon", "2", "--track"], ["--cf-horizon", "0", "--adv-norm", "return-range"]])
-def test_smoke_run_writes_metrics(tmp_path, extra):
+@pytest.mark.parametrize("extra,total", [
+    (["--cf-horizon", "2", "--track"], 240),
+    (["--cf-horizon", "0", "--adv-norm", "return-range", "--total-timesteps", "200", "--eval-interval", "100"], 200),
+])
+def test_smoke_run_writes_metrics(tmp_path, extra, total):
     out = run_script(tmp_path, *TINY_FLAGS, *extra)
     assert out.returncode == 0, out.stderr[-3000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
@@ -411,7 +414,7 @@ def test_smoke_run_writes_metrics(tmp_path, extra):
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     episodes = [r for r in rows if "charts/episodic_return" in r]
     updates = [r for r in rows if "losses/model" in r]
-    assert [r["global_step"] for r in episodes] == [80, 160, 240]
+    assert [r["global_step"] for r in episodes] == [80, 160, 240][:total // 80]
     assert len(updates) == 2  # after the episodes ending at 80 and 160; none after the last one
     for key in ["losses/model_pred_state", "losses/model_pred_reward", "losses/model_pred_cont", "losses/model_dyn",
                 "losses/model_rep", "losses/actor", "losses/critic", "credit/abs_adv_agent0", "credit/abs_adv_agent1",
@@ -419,8 +422,11 @@ def test_smoke_run_writes_metrics(tmp_path, extra):
         assert all(math.isfinite(r[key]) for r in updates), key
     assert "charts/SPS" in episodes[0]
     evals = [r for r in rows if "eval/episodic_return" in r]
-    # at the first episode end after each multiple of --eval-interval 120 (episodes end at 80, 160, 240)
-    assert [r["global_step"] for r in evals] == [160, 240] and all(math.isfinite(r["eval/episodic_return"]) for r in evals)
+    # at the first episode end after each multiple of --eval-interval (episodes end at 80, 160, 240), or at the end
+    # of the run where that episode end never comes: 120 gives 160 and 240; 100 with a budget of 200 gives 160 and
+    # 200, inside the third episode
+    assert [r["global_step"] for r in evals] == [160, total]
+    assert all(math.isfinite(r["eval/episodic_return"]) for r in evals)
     assert all(r["eval/episodic_length"] == 80 for r in evals)  # --max-episode-steps 80; HalfCheetah never terminates
 
 

@@ -370,8 +370,9 @@ def test_smoke_run_writes_win_rates(tmp_path, extra):
     assert [r["global_step"] for r in updates] == learned
     assert not every or len(learned) < sum(60 <= r["global_step"] < 200 for r in episodes)
     evals = [r for r in rows if "eval/win_rate" in r]
-    # at the first battle end after step 100 (the run may end inside a battle before a second one)
-    assert evals and evals[0]["global_step"] >= 100 and all(0 <= r["eval/win_rate"] <= 1 for r in evals)
+    # at the first battle end after step 100, and at step 200, the end of the run (inside a battle, or at its end)
+    assert [r["global_step"] for r in evals][1:] == [200] and 100 <= evals[0]["global_step"] < 200
+    assert all(0 <= r["eval/win_rate"] <= 1 for r in evals)
     # sampled actions (Table 1's measure) and greedy ones beside them
     assert all(0 <= r["eval/greedy_win_rate"] <= 1 and 1 <= r["eval/greedy_episodic_length"] <= 100 for r in evals)
     assert all(1 <= r["eval/episodic_length"] <= 100 for r in evals)  # a battle: one step at least, SMAX's cap 100
