@@ -508,6 +508,26 @@ def test_sigterm_mid_iteration_stops_at_once_and_resume_reproduces_the_run(tmp_p
     assert len((c / "command.txt").read_text().splitlines()) == 2
 
 
+def test_sigterm_during_the_end_of_run_evaluation_then_resume_redoes_it(tmp_path):
+    """A budget of 200 ends inside the third episode (80 steps each) with an evaluation due at 200 (--eval-interval
+    100). SIGTERM during that evaluation: exit 143, nothing of it logged, the checkpoint is the episode end at 160;
+    the resumed run replays steps 161-200 and then evaluates at 200."""
+    flags = [*TINY_FLAGS, "--total-timesteps", "200", "--eval-interval", "100", "--eval-episodes", "100",
+             "--save-model", "--checkpoint-interval", "0"]
+    proc = start_script(tmp_path, *flags)
+    _, err = sigterm_during_training(proc, shown=rb"200/200[^\r\n]*evaluation episode")
+    assert proc.returncode == 143 and "SIGTERM: stopping at the next update" in err, err[-2000:]
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]["global_step"] == 160
+    kept = metrics(run_dir)
+    assert [r["global_step"] for r in kept if "eval/episodic_return" in r] == [160]
+    out = resume(run_dir)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = metrics(run_dir)
+    assert rows[:len(kept)] == kept
+    assert [(r["global_step"], "eval/episodic_return" in r) for r in rows[len(kept):]] == [(200, True)]
+
+
 @pytest.fixture(scope="module")
 def saved_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("saved")

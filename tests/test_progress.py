@@ -2,6 +2,7 @@
 to the bar, and a stop asked for between two updates (the run-level SIGTERM tests are in each script's tests)."""
 import math
 import os
+import re
 import signal
 
 import pytest
@@ -83,13 +84,14 @@ def test_every_update_is_reported_and_a_stop_lands_between_two(module, progress_
     assert learner.wm_opt.state_dict()["state"][0]["step"].item() == steps_before + 1
 
 
-def sigterm_during_training(proc):
+def sigterm_during_training(proc, shown=rb"model update"):
     """SIGTERM as soon as the bar of the run `proc` (stderr piped) shows a model update, that is mid training
-    iteration; returns what it then printed, as communicate() does."""
+    iteration (or shows what the regular expression `shown` matches); returns what it then printed, as
+    communicate() does."""
     seen = b""
-    while b"model update" not in seen:
+    while not re.search(shown, seen):
         chunk = os.read(proc.stderr.fileno(), 4096)
-        assert chunk, (seen + proc.stderr.read().encode())[-2000:]  # the run ended before it trained
+        assert chunk, (seen + proc.stderr.read().encode())[-2000:]  # the run ended before it showed that
         seen += chunk
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=600)
