@@ -24,7 +24,7 @@ from macd_mamujoco import (  # noqa: E402
     shapley_coalitions, symexp, symlog, write_state_error,
 )
 from plot import read_run  # noqa: E402
-from test_progress import sigterm_during_training  # noqa: E402
+from test_progress import sigterm_when_shown  # noqa: E402
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
 TINY_FLAGS = ["--total-timesteps", "240", "--eval-interval", "120", "--eval-episodes", "1", "--max-episode-steps", "80", "--learning-starts", "80", "--model-epochs", "2",
@@ -492,7 +492,7 @@ def test_sigterm_mid_iteration_stops_at_once_and_resume_reproduces_the_run(tmp_p
     assert len(metrics(a)) == 7  # 3 episodes, 2 training iterations, 2 evaluations
     assert json.loads((a / "args.json").read_text())["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
     proc = start_script(tmp_path / "c", *flags)
-    _, err = sigterm_during_training(proc)
+    _, err = sigterm_when_shown(proc)
     assert proc.returncode == 143 and "SIGTERM: stopping at the next update" in err, err[-2000:]
     (c,) = (tmp_path / "c" / "runs").iterdir()
     checkpoint = torch.load(c / "checkpoint.pt", weights_only=True)
@@ -515,7 +515,7 @@ def test_sigterm_during_the_end_of_run_evaluation_then_resume_redoes_it(tmp_path
     flags = [*TINY_FLAGS, "--total-timesteps", "200", "--eval-interval", "100", "--eval-episodes", "100",
              "--save-model", "--checkpoint-interval", "0"]
     proc = start_script(tmp_path, *flags)
-    _, err = sigterm_during_training(proc, shown=rb"200/200[^\r\n]*evaluation episode")
+    _, err = sigterm_when_shown(proc, shown=rb"200/200[^\r\n]*evaluation episode")
     assert proc.returncode == 143 and "SIGTERM: stopping at the next update" in err, err[-2000:]
     (run_dir,) = (tmp_path / "runs").iterdir()
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["counters"]["global_step"] == 160

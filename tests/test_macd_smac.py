@@ -23,7 +23,7 @@ from macd_smac import (  # noqa: E402
     Args, Learner, coalition_actions, coma_actions, coma_alternatives, counterfactual_q, credit_advantage, imagine,
     macd_coalitions, policy_step, shapley_coalitions,
 )
-from test_progress import sigterm_during_training  # noqa: E402
+from test_progress import sigterm_when_shown  # noqa: E402
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
 TINY_FLAGS = ["--map-name", "3m", "--total-timesteps", "200", "--learning-starts", "60", "--model-epochs", "2",
@@ -449,7 +449,7 @@ def test_sigterm_mid_iteration_then_resume_reproduces_the_run_then_eval_video(tm
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "macd_smac.py"), "--runs-dir",
                              str(tmp_path / "b" / "runs"), *flags], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    _, err = sigterm_during_training(proc)
+    _, err = sigterm_when_shown(proc)
     assert proc.returncode == 143, err[-2000:]
     (a,), (b,) = ((tmp_path / n / "runs").iterdir() for n in ("a", "b"))
     assert torch.load(b / "checkpoint.pt", weights_only=True)["episode_end_work"]

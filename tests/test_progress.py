@@ -84,9 +84,9 @@ def test_every_update_is_reported_and_a_stop_lands_between_two(module, progress_
     assert learner.wm_opt.state_dict()["state"][0]["step"].item() == steps_before + 1
 
 
-def sigterm_during_training(proc, shown=rb"model update"):
-    """SIGTERM as soon as the bar of the run `proc` (stderr piped) shows a model update, that is mid training
-    iteration (or shows what the regular expression `shown` matches); returns what it then printed, as
+def sigterm_when_shown(proc, shown=rb"model update"):
+    """SIGTERM as soon as the bar of the run `proc` (stderr piped) shows what the regular expression `shown`
+    matches (by default a model update, that is mid training iteration); returns what it then printed, as
     communicate() does."""
     seen = b""
     while not re.search(shown, seen):
