@@ -11,7 +11,8 @@ run's mean over its own points in the last W env steps of that range). Beside th
 Agarwal et al. (2021, rliable) over the same per-run scores: each group's interquartile mean with its 95% stratified-
 bootstrap interval, and for each pair of groups the probability of improvement P(X > Y), the chance that a run of X
 scores above a run of Y (ties count half), with its bootstrap interval. With --metric state_error,
-the curves are each run's state_error.csv (Fig. 5b: global-state error against the imagination horizon).
+the curves are each run's state_error.csv (Fig. 5b: global-state error against the imagination horizon). With
+--eval-only, the per-run score is its final checkpoint's evaluation instead (eval_only.jsonl).
 """
 import itertools
 import json
@@ -52,6 +53,9 @@ class Plot:
     window: float = 0
     """the printed summary per run: the mean of its points in the last this many env steps of the common range, a
     steadier final score than one evaluation (0: the curve's value at the last common step)"""
+    eval_only: bool = False
+    """the printed summary per run: the metric in the last row of its eval_only.jsonl, the evaluation of its final
+    checkpoint (`--resume <run_dir> --eval-only`), for runs whose metrics end before their budget does"""
     bootstrap_reps: int = 10000
     """resamples of the stratified bootstrap behind the robust statistics (rliable's default: 50000)"""
 
@@ -77,6 +81,18 @@ def read_run(run_dir: str, metric: str):
                 steps.append(row["global_step"])
                 values.append(row[metric])
     return args, np.array(steps, float), np.array(values, float)
+
+
+def read_eval_only(run_dir: str, metric: str) -> float:
+    """The metric in the last row of the run's eval_only.jsonl (written by `--resume <run_dir> --eval-only`)."""
+    path = os.path.join(run_dir, "eval_only.jsonl")
+    if not os.path.exists(path):
+        raise ValueError(f"{run_dir} has no eval_only.jsonl: run `--resume {run_dir} --eval-only` first")
+    with open(path) as f:
+        rows = [json.loads(line) for line in f if line.strip()]
+    if not rows or metric not in rows[-1]:
+        raise ValueError(f"{path} has no {metric!r} in its last row")
+    return rows[-1][metric]
 
 
 def mean_and_ci(curves: np.ndarray):
@@ -113,7 +129,9 @@ def robust_statistics(finals: dict[str, np.ndarray], reps: int) -> list[str]:
 
 
 def main(p: Plot) -> None:
-    groups = {}
+    if p.eval_only and (p.window or p.metric in STATE_ERROR):
+        raise ValueError("--eval-only scores a run by one evaluation: it takes neither --window nor a state error")
+    groups, evaluated = {}, {}  # group -> its runs' curves, and their final checkpoints' scores (--eval-only)
     for run_dir in p.runs:
         try:
             args, steps, values = read_run(run_dir, p.metric)
@@ -127,6 +145,8 @@ def main(p: Plot) -> None:
                 raise ValueError(f"--group-by {key.replace('_', '-')!r} is not a flag of {run_dir}")
         label = ", ".join(f"{key}={args[key]}" for key in keys)
         groups.setdefault(label, []).append((steps, values))
+        if p.eval_only:
+            evaluated.setdefault(label, []).append(read_eval_only(run_dir, p.metric))
     if not groups:
         raise ValueError("no run directories given")
 
@@ -154,6 +174,8 @@ def main(p: Plot) -> None:
             if min(map(len, inside)) == 0:
                 raise ValueError(f"--window {p.window:g}: a run of {label} has no point in {where}")
             finals[label] = np.array([x.mean() for x in inside])
+        if p.eval_only:
+            where, finals[label] = "of the final checkpoint (eval_only.jsonl)", np.array(evaluated[label])
         (m,), (c,) = mean_and_ci(finals[label][:, None])
         interval = f" +- {c:.4g}" if len(runs) > 1 else " (one run: no interval)"
         print(f"{label}: {len(runs)} runs, {p.metric} {where}: {m:.4g}{interval}")

@@ -665,6 +665,17 @@ def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):
     out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
                           "--metric", "state_error_nmse", "--out", str(tmp_path / "n.png")], capture_output=True, text=True)
     assert "exp_name=x: 2 runs, state_error_nmse at imagination horizon 2: 2 +- 6.353" in out.stdout
+    # --eval-only: each run scored by the last row of its eval_only.jsonl (5 and 7), not by its curve
+    command = [sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
+               "--eval-only", "--out", str(tmp_path / "f.png")]
+    out = subprocess.run(command, capture_output=True, text=True)
+    assert out.returncode == 1 and out.stderr.startswith(f"error: {tmp_path / 'run1'} has no eval_only.jsonl")
+    for seed, final in ((1, 5.0), (2, 7.0)):
+        (tmp_path / f"run{seed}" / "eval_only.jsonl").write_text(
+            "".join(json.dumps({"global_step": 20, "charts/episodic_return": v}) + "\n" for v in (0.0, final)))
+    out = subprocess.run(command, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert "2 runs, charts/episodic_return of the final checkpoint (eval_only.jsonl): 6 +- 12.71" in out.stdout
 
 
 def test_plot_robust_statistics_by_hand(tmp_path):
