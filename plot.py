@@ -38,8 +38,9 @@ class Plot:
     runs: Annotated[list[str], tyro.conf.Positional] = field(default_factory=list)
     """run directories (runs/<run_name>)"""
     metric: str = "charts/episodic_return"
-    """the metrics.jsonl key to draw, or state_error / state_error_nmse (each run's state_error.csv, Fig. 5b: raw or
-    normalised by the variance of the scored states)"""
+    """the metrics.jsonl key to draw; keys joined by + draw their sum in each row that has them all (the training
+    time of an iteration: time/model_s+time/imagination_s+time/counterfactual_s+time/ppo_s); or state_error /
+    state_error_nmse (each run's state_error.csv, Fig. 5b: raw or normalised by the variance of the scored states)"""
     group_by: list[str] = field(default_factory=list)
     """the flags whose values group the runs (e.g. credit, or credit world-model); none: by experiment name"""
     out: str = "plot.png"
@@ -69,17 +70,17 @@ def read_run(run_dir: str, metric: str):
             header = f.readline().strip().split(",")
         table = np.loadtxt(os.path.join(run_dir, "state_error.csv"), delimiter=",", skiprows=1, ndmin=2)
         return args, table[:, 0], table[:, header.index(STATE_ERROR[metric])]
-    steps, values = [], []
+    steps, values, keys = [], [], metric.split("+")
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         for line in f:
             row = json.loads(line)
-            if metric in row:
+            if all(key in row for key in keys):
                 # a run killed (not stopped) and resumed redoes the steps after its last checkpoint: the later
                 # launch's rows replace the earlier ones, so the steps stay increasing
                 while steps and steps[-1] >= row["global_step"]:
                     del steps[-1], values[-1]
                 steps.append(row["global_step"])
-                values.append(row[metric])
+                values.append(sum(row[key] for key in keys))
     return args, np.array(steps, float), np.array(values, float)
 
 

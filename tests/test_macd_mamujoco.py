@@ -713,6 +713,16 @@ def test_plot_keeps_the_latest_launch_of_steps_a_resume_redid(tmp_path):
     assert steps.tolist() == [0, 10, 20] and values.tolist() == [1.0, 5.0, 6.0]
 
 
+def test_plot_sums_metrics_joined_by_plus(tmp_path):
+    """--metric a+b: the sum of a and b in each row that has both (a row with a alone is no point)."""
+    (tmp_path / "args.json").write_text("{}")
+    rows = [{"global_step": 0, "a": 1.0}, {"global_step": 10, "a": 1.0, "b": 2.5},
+            {"global_step": 20, "a": 3.0, "b": 4.0}]
+    (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+    _, steps, values = read_run(str(tmp_path), "a+b")
+    assert steps.tolist() == [10, 20] and values.tolist() == [3.5, 7.0]
+
+
 def test_state_error_normalised_by_the_variance_of_the_scored_states(tmp_path):
     """state_error.csv by hand: errors 1, 3 and 3, 5 over two episodes at horizons 1, 2, state variance 2."""
     write_state_error(str(tmp_path), np.array([[1.0, 3.0], [3.0, 5.0]]), 2.0, "CIDE")
