@@ -440,11 +440,11 @@ def metrics(run_dir):
 
 
 def test_sigterm_mid_iteration_then_resume_reproduces_the_run_then_eval_video(tmp_path):
-    """A run stopped by SIGTERM during a training iteration (100 model updates) stops before the next update with
+    """A run stopped by SIGTERM during a training iteration (40 model updates) stops before the next update with
     the checkpoint of the battle end before it; resumed, it redoes that iteration and its metrics are those of an
     uninterrupted run of the same seed (JAX keys, torch, numpy and the win-rate window all restored). Then
     --eval-only records a gif."""
-    flags = [*TINY_FLAGS, "--model-epochs", "100", "--save-model"]
+    flags = [*TINY_FLAGS, "--total-timesteps", "130", "--model-epochs", "40", "--save-model"]
     assert run_script(tmp_path / "a", *flags).returncode == 0
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "macd_smac.py"), "--runs-dir",
                              str(tmp_path / "b" / "runs"), *flags], cwd=ROOT, stdout=subprocess.PIPE,
