@@ -1,7 +1,7 @@
 """Suite-wide setup: one persistent JAX compilation cache for the session, shared by the SMAX runs the tests start
 as subprocesses (they inherit the environment), so each compiles SMAX's step and reset once per suite instead of
-once per run (about 10 s a run on 2 cores). The compiled programs are the same either way; the scripts themselves
-leave JAX's defaults alone."""
+once per run (about 10 s a run, on one thread of this 2-core machine). The compiled programs are the same either
+way; the scripts themselves leave JAX's defaults alone."""
 import os
 import shutil
 import tempfile
