@@ -948,9 +948,9 @@ def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: st
              phase=lambda text: None):
     """`episodes` battles of a separate environment with sampled actions (eval/...: Table 1's measure, since the
     authors' controller samples its actions in every battle, REFERENCE.md section 2), then as many with greedy ones
-    (eval/greedy_...): win rate, team return, length, and where the task knows its answers, the normalised return
-    (0 = random actions, 1 = optimum). With `video`, the first sampled battle is recorded there. `phase` is told of
-    every battle (Progress.phase)."""
+    (eval/greedy_...): team return, length, and the win rate of battles, or where the task knows its answers (it
+    has no battles), the normalised return (0 = random actions, 1 = optimum). With `video`, the first sampled battle
+    is recorded there. `phase` is told of every battle (Progress.phase)."""
     out = {}
     for prefix, greedy in (("eval/", False), ("eval/greedy_", True)):
         eps = []
@@ -958,10 +958,11 @@ def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: st
             phase(f"evaluation battle {e + 1 + greedy * episodes}/{2 * episodes}")
             eps.append(run_episode(env, wm, actor, device, greedy, video=None if greedy or e else video))
         returns = [ep["reward"].sum() for ep in eps]
-        out |= {f"{prefix}win_rate": float(np.mean([ep["won"] for ep in eps])),
-                f"{prefix}episodic_return": float(np.mean(returns)),
+        out |= {f"{prefix}episodic_return": float(np.mean(returns)),
                 f"{prefix}episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
-        if eps[0]["reference"] is not None:
+        if eps[0]["reference"] is None:
+            out[f"{prefix}win_rate"] = float(np.mean([ep["won"] for ep in eps]))
+        else:
             out[f"{prefix}normalized_return"] = normalized_return(returns, [ep["reference"] for ep in eps])
     return out
 
@@ -1335,12 +1336,15 @@ if __name__ == "__main__":
             if not done:  # ended or stopped inside an episode: a resumed run redoes it from the last episode end
                 break
             sps = (global_step - progress.start_step) / (time.perf_counter() - progress.start)
-            counters["won"] = (counters["won"] + [float(won)])[-args.win_rate_window:]
-            win_rate = float(np.mean(counters["won"]))
-            log(global_step, {"charts/episodic_return": ep_return, "charts/episodic_length": ep_len,
-                              "charts/battle_won": float(won), "charts/win_rate": win_rate, "charts/SPS": sps})
+            battle = {}  # a battle's outcome and the win rate; the known-answer task has neither
+            if env.reference_returns() is None:
+                counters["won"] = (counters["won"] + [float(won)])[-args.win_rate_window:]
+                battle = {"charts/battle_won": float(won), "charts/win_rate": float(np.mean(counters["won"]))}
+            log(global_step, {"charts/episodic_return": ep_return, "charts/episodic_length": ep_len} | battle
+                | {"charts/SPS": sps})
             counters["global_step"] = global_step
-            progress.episode(global_step, ep_len, ret=f"{ep_return:.2f}", win=f"{win_rate:.2f}", sps=f"{sps:.0f}")
+            win = {"win": f"{battle['charts/win_rate']:.2f}"} if battle else {}
+            progress.episode(global_step, ep_len, ret=f"{ep_return:.2f}", **win, sps=f"{sps:.0f}")
         # Algorithm 1: learn after every episode (not after the last one), or after every --train-every env steps
         every, redo_episode_end, work_logs, video = args.train_every, False, [], None
         learn = ((not every or global_step // every > counters["last_train"] // every)

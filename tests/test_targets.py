@@ -1,7 +1,10 @@
 """The known-answer tasks (envs/targets.py): their answers by hand, and short learning runs of both scripts that a
 broken credit rule or a flipped advantage fails."""
+import itertools
 import json
 import os
+import re
+import shlex
 import subprocess
 import sys
 
@@ -97,10 +100,10 @@ def test_discrete_targets():
 
 
 # --- learning: short runs that a broken learner fails ------------------------------------------------------------
-def learning_run(tmp_path, script, *flags, metric="eval/normalized_return"):
+def learning_run(tmp_path, script, *flags, metric="eval/normalized_return", env=None):
     """Train on the grid file's small known-answer settings (results/known_answer/*.yaml) for a short budget;
-    return the last evaluation's normalised return."""
-    env = dict(os.environ, OMP_NUM_THREADS="1")  # float sums depend on the thread count: one, on every machine
+    return the last evaluation's normalised return. `env`: variables set for the run (default: one thread)."""
+    env = dict(os.environ, **(env or {"OMP_NUM_THREADS": "1"}))  # float sums depend on the thread count
     out = subprocess.run([sys.executable, os.path.join(ROOT, script), "--runs-dir", str(tmp_path), *flags],
                          capture_output=True, text=True, cwd=ROOT, timeout=900, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -109,22 +112,34 @@ def learning_run(tmp_path, script, *flags, metric="eval/normalized_return"):
     return [r for r in rows if metric in r][-1][metric]
 
 
-KNOWN_ANSWER_DISCRETE = [  # results/known_answer/targets_discrete.yaml's settings, a shorter budget
-    "--backend", "targets", "--map-name", "2x3", "--total-timesteps", "1000", "--learning-starts", "100",
-    "--train-every", "50", "--eval-interval", "1000", "--eval-episodes", "16", "--seq-len", "10", "--model-epochs", "30",
-    "--model-batch-size", "64", "--model-lr", "1e-3", "--imag-epochs", "1", "--imag-batch-size", "16",
-    "--imag-horizon", "5", "--ppo-epochs", "4", "--ppo-minibatch-size", "200", "--hidden-dim", "32", "--deter-dim", "32",
-    "--stoch-groups", "4", "--stoch-classes", "4", "--heads", "2", "--ff-dim", "64", "--comm-layers", "1",
-    "--cf-horizon", "2", "--cf-batch-size", "8192"]
+def readme_learning_check(readme: str):
+    """README's learning check: the variables in front of its command, the command's words, and the figures its
+    text states per seed ("`--seed 1`: 0.76")."""
+    section = readme.split("**Learning check**", 1)[1].split("\n## ", 1)[0]
+    prose, block = section.split("```", 2)[:2]
+    words = shlex.split(block.replace("\\\n", " "))
+    variables = dict(w.split("=", 1) for w in itertools.takewhile(lambda w: re.fullmatch(r"[A-Z_]+=\S*", w), words))
+    figures = {seed: float(value) for seed, value in re.findall(r"`--seed (\d+)`: (-?\d+\.\d+)", prose)}
+    return variables, words[len(variables):], figures
 
 
-def test_macd_learns_the_discrete_targets_task(tmp_path):
-    """2 agents, 3 actions, 1000 env steps, seeds 1 and 3 (half a minute each on one core): the greedy MACD policy's
-    mean normalised return is well above random (0). Measured: 0.97 and 0.75 (seed 2: 0.86); with the advantages'
-    sign flipped -0.50 and -0.47; with each agent given the other's advantage 0.21 and -0.48."""
-    scores = [learning_run(tmp_path / seed, "macd_smac.py", *KNOWN_ANSWER_DISCRETE, "--seed", seed,
-                           metric="eval/greedy_normalized_return") for seed in ("1", "3")]
-    assert np.mean(scores) > 0.5, scores
+def test_readme_learning_check_gives_the_figures_it_states_and_learns(tmp_path):
+    """README's learning check exactly as written (2 agents, 3 actions, 1000 env steps, about a minute a seed), for
+    each seed whose figure README states: the run is deterministic once its variables pin the arithmetic, so its
+    greedy normalised return must be the stated one to the rounding of two decimals; a changed random stream fails
+    here and names the documents to update. And the greedy MACD policy must be well above random (0): with the
+    advantages' sign flipped, or each agent given the other's advantage, it is not (docs/known_answer.md)."""
+    with open(os.path.join(ROOT, "README.md")) as f:
+        variables, (python, script, *flags), figures = readme_learning_check(f.read())
+    assert python == "python" and script == "macd_smac.py" and flags[-2] == "--seed", flags[-2:]
+    assert variables.get("OMP_NUM_THREADS") == "1" and len(figures) >= 2, (variables, figures)
+    scores = {seed: learning_run(tmp_path / seed, script, *flags[:-2], "--seed", seed, env=variables,
+                                 metric="eval/greedy_normalized_return") for seed in figures}
+    moved = {f"--seed {seed}": (figures[seed], round(scores[seed], 4)) for seed in figures
+             if abs(scores[seed] - figures[seed]) > 0.005 + 1e-9}
+    assert not moved, (f"README's learning check states / now gives {moved}: update its figures in README.md and "
+                       "the planted-bug table of docs/known_answer.md that compares with them")
+    assert np.mean(list(scores.values())) > 0.5, scores
 
 
 def test_continuous_targets_run_logs_normalized_return_and_lazy_credit(tmp_path):
