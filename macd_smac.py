@@ -113,6 +113,10 @@ class Args:
     """when Eq. 9 is computed: in every PPO epoch with the up-to-date policy (Algorithm 1 line 17, and the authors'
     MaMuJoCo learner), or once per imagination epoch before its PPO epochs (the authors' SMAC learner, REFERENCE.md
     section 2: --ppo-epochs times fewer branch rollouts)"""
+    credit_noise_states: int = 128
+    """imagined states per imagination epoch whose advantages are computed a second time, with random numbers of an
+    independent stream, to tell the credit's signal from its noise (credit/signal_agent*, noise_agent*, snr_agent*;
+    docs/runs.md); the run's own random numbers stay as they were, so the run is the same with or without (0: off)"""
     cf_horizon: int = 8
     """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best; the authors' SMAC code uses 1).
     0 = critic only: A_i = V(x'_1) - V(x'_1 with d
@@ -226,7 +230,7 @@ def check_args(args: Args) -> None:
                 "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite", "reward_scale"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
-                    "checkpoint_interval", "adv_eps"]
+                    "checkpoint_interval", "adv_eps", "credit_noise_states"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -629,6 +633,16 @@ def credit_advantage(q, plus, minus, weight):
     return (weight * (q[:, plus] - q[:, minus])).sum(-1)
 
 
+def credit_signal_noise(adv, again):
+    """Signal and noise of advantages (B, N), from a second estimate `again` of them on the same states with
+    independent random numbers: with A = mu(x) + e and A' = mu(x) + e', E[A A'] = E[mu^2] is the power of what the
+    state and the actions decide, E[(A - A')^2] / 2 = E[Var e] that of what the rollouts' random numbers add.
+    Returns per agent (N,) their root mean squares and their ratio (0 where both are 0)."""
+    signal = (adv * again).mean(0).clamp(min=0)
+    noise = (adv - again).pow(2).mean(0) / 2
+    return signal.sqrt(), noise.sqrt(), signal / noise.clamp(min=1e-12)
+
+
 def coalition_actions(a, masks, default_action):
     """Eq. 3: joint actions a (B, N, A), coalitions masks (K, N) -> (B, K, N, A), agents outside a coalition play d
     (a scalar or an (A,) vector)."""
@@ -773,13 +787,14 @@ class Learner:
         self.phase = lambda text: None  # told what runs before every update (Progress.phase, which may raise Stopped)
         # d of Eq. 9: the zero vector (Sec. 3.2), or the one-hot stop / no-op action
         self.default_action = 0.0 if args.default_action == "zero" else torch.eye(A, device=device)[env.noop_action]
+        self.noise_draws = 0  # second estimates of the credit so far: each seeds its own random stream
         self.coma_width = A  # P: alternatives a'_i per agent in Eq. 2, all of agent i's actions
 
     PARTS = ("wm", "actor", "critic", "slow_critic", "wm_opt", "actor_opt", "critic_opt")
 
     def state_dict(self):
         counters = {"ent_coef": self.ent_coef, "nonfinite": dict(self.nonfinite),
-                    "nonfinite_in_a_row": dict(self.nonfinite_in_a_row)}
+                    "nonfinite_in_a_row": dict(self.nonfinite_in_a_row), "noise_draws": self.noise_draws}
         return {k: getattr(self, k).state_dict() for k in self.PARTS} | counters
 
     def load_state_dict(self, state):
@@ -787,6 +802,7 @@ class Learner:
             getattr(self, k).load_state_dict(state[k])
         self.ent_coef, self.nonfinite, self.nonfinite_in_a_row = (state[k] for k in ("ent_coef", "nonfinite",
                                                                                      "nonfinite_in_a_row"))
+        self.noise_draws = state.get("noise_draws", 0)  # checkpoints written before the credit noise: none yet
 
     def step(self, name: str, opt, params, loss):
         """One gradient step; skipped, and counted, when the loss or the gradient norm is not finite. After
@@ -863,6 +879,21 @@ class Learner:
             out.append(credit_advantage(q, plus, minus, weight))
         return torch.cat(out).clone(), len(d["a"]) * branches
 
+    def credit_noise(self, d, adv, stage: str):
+        """The credit/ figures of the advantages `adv` (H*B, N) that the PPO epochs use: on --credit-noise-states of
+        the imagined states, evenly spaced, the --credit rule once more with random numbers of a stream of its own
+        (seeded from --seed and a counter; the run's stream is put back as it was), then credit_signal_noise."""
+        idx = torch.linspace(0, len(adv) - 1, min(self.args.credit_noise_states, len(adv)), device=adv.device).long()
+        seed = int(np.random.SeedSequence([self.args.seed, self.noise_draws]).generate_state(1)[0])
+        self.noise_draws += 1
+        with torch.random.fork_rng(devices=[torch.cuda.current_device()] if self.device.type == "cuda" else []):
+            torch.manual_seed(seed)
+            again = self.advantages({k: v[idx] for k, v in d.items()}, f"{stage}: credit noise")[0]
+        signal, noise, snr = credit_signal_noise(adv[idx], again)
+        return ({f"credit/signal_agent{i}": v.item() for i, v in enumerate(signal)}
+                | {f"credit/noise_agent{i}": v.item() for i, v in enumerate(noise)}
+                | {f"credit/snr_agent{i}": v.item() for i, v in enumerate(snr)})
+
     def ppo_update(self, d, adv, mb):
         """Algorithm 1 lines 18-19 on one minibatch: actor by Eq. 12 plus the entropy bonus, critic by Eq. 8."""
         args = self.args
@@ -895,6 +926,9 @@ class Learner:
                     logs.append({f"credit/abs_adv_agent{i}": v.item() for i, v in enumerate(adv.abs().mean(0))}
                                 | {f"credit/adv_agent{i}": v.item() for i, v in enumerate(adv.mean(0))}
                                 | {"charts/imag_target": d["target"].mean().item(), "charts/adv_std": adv.std().item()})
+                    if ppo_epoch == 0 and args.credit_noise_states and args.credit != "rmco":  # RMCO: no rollouts
+                        with timed(times, "credit_noise"):
+                            logs[-1] |= self.credit_noise(d, adv, stage)
                     adv, scale = normalize_advantages(adv, d["target"], args.adv_norm, args.adv_eps)
                     logs[-1]["charts/adv_scale"] = scale
                 with timed(times, "ppo"):

@@ -12,7 +12,11 @@ Agarwal et al. (2021, rliable) over the same per-run scores: each group's interq
 bootstrap interval, and for each pair of groups the probability of improvement P(X > Y), the chance that a run of X
 scores above a run of Y (ties count half), with its bootstrap interval. With --metric state_error,
 the curves are each run's state_error.csv (Fig. 5b: global-state error against the imagination horizon). With
---eval-only, the per-run score is its final checkpoint's evaluation instead (eval_only.jsonl).
+--eval-only, the per-run score is its final checkpoint's evaluation instead (eval_only.jsonl). With --per-agent, the
+metric is a prefix and each agent i gets a panel of <metric><i> (credit/snr_agent -> credit/snr_agent0, ...); on the
+known-answer tasks the lazy agents' panels are marked.
+
+    python plot.py runs/Targets_4x2+2__* --metric credit/snr_agent --per-agent --group-by credit
 """
 import itertools
 import json
@@ -25,6 +29,8 @@ from typing import Annotated
 
 import numpy as np
 import tyro
+
+from envs.targets import parse_conf
 
 # two-sided 95% quantiles of Student's t for 1..30 degrees of freedom; 1.96 beyond
 T95 = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131,
@@ -59,6 +65,8 @@ class Plot:
     checkpoint (`--resume <run_dir> --eval-only`), for runs whose metrics end before their budget does"""
     bootstrap_reps: int = 10000
     """resamples of the stratified bootstrap behind the robust statistics (rliable's default: 50000)"""
+    per_agent: bool = False
+    """--metric is a prefix: one panel per agent i of <metric><i>, e.g. credit/snr_agent, credit/abs_adv_agent"""
 
 
 def read_run(run_dir: str, metric: str):
@@ -129,38 +137,63 @@ def robust_statistics(finals: dict[str, np.ndarray], reps: int) -> list[str]:
     return lines
 
 
-def main(p: Plot) -> None:
-    if p.eval_only and (p.window or p.metric in STATE_ERROR):
-        raise ValueError("--eval-only scores a run by one evaluation: it takes neither --window nor a state error")
-    groups, evaluated = {}, {}  # group -> its runs' curves, and their final checkpoints' scores (--eval-only)
+def load_groups(p: Plot, metric: str):
+    """The runs' curves of `metric` grouped by the --group-by flags, their final checkpoints' scores (--eval-only),
+    and the args of the first run."""
+    groups, evaluated, first = {}, {}, None  # group -> its runs' curves, and their final checkpoints' scores
     for run_dir in p.runs:
         try:
-            args, steps, values = read_run(run_dir, p.metric)
+            args, steps, values = read_run(run_dir, metric)
         except (OSError, ValueError) as e:
             raise ValueError(f"{run_dir} is not a readable run directory ({type(e).__name__})") from None
         if len(steps) == 0:
-            raise ValueError(f"{run_dir}/metrics.jsonl has no {p.metric!r}")
+            raise ValueError(f"{run_dir}/metrics.jsonl has no {metric!r}")
         keys = [flag.replace("-", "_") for flag in p.group_by or ["exp-name"]]
         for key in keys:
             if key not in args:
                 raise ValueError(f"--group-by {key.replace('_', '-')!r} is not a flag of {run_dir}")
         label = ", ".join(f"{key}={args[key]}" for key in keys)
         groups.setdefault(label, []).append((steps, values))
+        first = first or args
         if p.eval_only:
-            evaluated.setdefault(label, []).append(read_eval_only(run_dir, p.metric))
+            evaluated.setdefault(label, []).append(read_eval_only(run_dir, metric))
     if not groups:
         raise ValueError("no run directories given")
+    return groups, evaluated, first
 
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def agent_metrics(p: Plot) -> list[str]:
+    """--per-agent: <metric><i> for every agent i that the first run's metrics.jsonl has."""
+    if not p.runs:
+        raise ValueError("no run directories given")
+    found = set()
+    try:
+        with open(os.path.join(p.runs[0], "metrics.jsonl")) as f:
+            for line in f:
+                found |= {int(k[len(p.metric):]) for k in json.loads(line) if k.startswith(p.metric)
+                          and k[len(p.metric):].isdigit()}
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{p.runs[0]} is not a readable run directory ({type(e).__name__})") from None
+    if not found:
+        raise ValueError(f"{p.runs[0]}/metrics.jsonl has no {p.metric!r}<i> (--per-agent takes a prefix, e.g. "
+                         "credit/snr_agent)")
+    return [f"{p.metric}{i}" for i in sorted(found)]
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    xlabel = "imagination horizon" if p.metric in STATE_ERROR else "env steps"
-    ylabel = {"state_error": "global-state MSE", "state_error_nmse": "global-state MSE / state variance"}.get(
-        p.metric, p.metric)
-    finals = {}  # group -> the per-run scores summarised above
+
+def lazy_agents(args: dict) -> range:
+    """The lazy agents of a known-answer task ("NxA+L": the last L), none elsewhere."""
+    conf = args.get("agent_conf") if args.get("scenario") == "Targets" else (
+        args.get("map_name") if args.get("backend") == "targets" else None)
+    if conf is None:
+        return range(0)
+    n, _, lazy = parse_conf(conf, "agent conf")
+    return range(n, n + lazy)
+
+
+def draw(ax, p: Plot, metric: str, groups: dict, evaluated: dict, xlabel: str):
+    """One panel: each group's mean over its runs with the 95% band; prints the summary lines of the metric and
+    returns the per-run scores they summarise."""
+    finals = {}  # group -> the per-run scores summarised below
     for label, runs in sorted(groups.items()):
         lo, hi = max(s[0] for s, _ in runs), min(s[-1] for s, _ in runs)
         grid = np.linspace(lo, hi, p.points) if hi > lo else np.array([hi])
@@ -179,15 +212,44 @@ def main(p: Plot) -> None:
             where, finals[label] = "of the final checkpoint (eval_only.jsonl)", np.array(evaluated[label])
         (m,), (c,) = mean_and_ci(finals[label][:, None])
         interval = f" +- {c:.4g}" if len(runs) > 1 else " (one run: no interval)"
-        print(f"{label}: {len(runs)} runs, {p.metric} {where}: {m:.4g}{interval}")
+        print(f"{label}: {len(runs)} runs, {metric} {where}: {m:.4g}{interval}")
         for x in p.at:
             (m,), (c,) = mean_and_ci(np.stack([np.interp([x], s, v) for s, v in runs]))
             interval = f" +- {c:.4g}" if len(runs) > 1 else ""
-            print(f"{label}: {len(runs)} runs, {p.metric} at {xlabel} {x:g}: {m:.4g}{interval}")
-    for line in robust_statistics(finals, p.bootstrap_reps):
-        print(line)
-    ax.set(xlabel=xlabel, ylabel=ylabel, title=p.title or p.metric)
-    ax.legend()
+            print(f"{label}: {len(runs)} runs, {metric} at {xlabel} {x:g}: {m:.4g}{interval}")
+    return finals
+
+
+def main(p: Plot) -> None:
+    if p.eval_only and (p.window or p.metric in STATE_ERROR):
+        raise ValueError("--eval-only scores a run by one evaluation: it takes neither --window nor a state error")
+    if p.per_agent and p.metric in STATE_ERROR:
+        raise ValueError("--per-agent draws per-agent metrics; the state error is the system's")
+    metrics = agent_metrics(p) if p.per_agent else [p.metric]
+    loaded = [load_groups(p, metric) for metric in metrics]
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(4, len(metrics))  # panels per row
+    rows = math.ceil(len(metrics) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(6 + 3.5 * (cols - 1), 4 * rows), sharey=p.per_agent, squeeze=False)
+    for ax in axes.flat[len(metrics):]:
+        ax.set_visible(False)
+    xlabel = "imagination horizon" if p.metric in STATE_ERROR else "env steps"
+    ylabel = {"state_error": "global-state MSE", "state_error_nmse": "global-state MSE / state variance"}.get(
+        p.metric, p.metric)
+    lazy = lazy_agents(loaded[0][2])
+    for i, (ax, metric, (groups, evaluated, _)) in enumerate(zip(axes.flat, metrics, loaded)):
+        for line in robust_statistics(draw(ax, p, metric, groups, evaluated, xlabel), p.bootstrap_reps):
+            print(line)
+        title = (f"agent {i}" + (" (lazy: no effect)" if i in lazy else "")) if p.per_agent else p.title or metric
+        ax.set(xlabel=xlabel, ylabel=ylabel if i % cols == 0 else None, title=title)
+    axes[0][0].legend()
+    if p.per_agent:
+        fig.suptitle(p.title or f"{p.metric}<i>")
     fig.tight_layout()
     fig.savefig(p.out, dpi=120)
     print(f"wrote {p.out}")

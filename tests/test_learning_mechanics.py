@@ -363,3 +363,191 @@ def test_latent_samples_follow_the_categorical(module):
     with torch.no_grad():
         zb = wm.sample(wm.probs(raw.expand(7, 3, 1, -1)), u)
     assert torch.equal(zb[:, 0], zb[:, 1]) and torch.equal(zb[:, 0], zb[:, 2])
+
+
+# --- what d is and where it enters, which critic and which step Eq. 8 reads, every loss term, the actor's floor ---
+@pytest.mark.parametrize("module", MODULES)
+def test_eq9_default_action_is_the_zero_vector_in_agent_i_branch_only(module, monkeypatch):
+    """Eq. 9 as the learner calls it: branch 0 starts from a_t, branch i+1 from a_t with agent i's action replaced
+    by d = the zero vector (Sec. 3.2), every other agent's action unchanged; macd_smac's --default-action noop puts
+    the map's stop action there instead."""
+    cases = [({}, None)] + ([({"default_action": "noop"}, 1)] if module is macd_smac else [])
+    for kw, noop in cases:
+        learner, replay, rng = setup(module, **kw)
+        if noop is not None:
+            learner.default_action = torch.eye(3)[noop]  # DiscreteTargets has no stop action: pretend action 1 is it
+        d = learner.imagination_batch(replay, rng)
+        seen = []
+        q = module.counterfactual_q
+        monkeypatch.setattr(module, "counterfactual_q", lambda *a: seen.append(a[5]) or q(*a))
+        learner.advantages(d)
+        first = torch.cat(seen)  # (B, N + 1, N, A)
+        a, N = d["a"], d["a"].shape[1]
+        d_vec = torch.zeros(a.shape[-1]) if noop is None else torch.eye(a.shape[-1])[noop]
+        assert first.shape[1] == N + 1 and torch.equal(first[:, 0], a)
+        for i in range(N):
+            assert (first[:, i + 1, i] == d_vec).all(), (i, first[:3, i + 1, i])
+            others = [j for j in range(N) if j != i]
+            assert torch.equal(first[:, i + 1, others], a[:, others])
+        monkeypatch.undo()
+
+
+@pytest.mark.parametrize("module", MODULES)
+@pytest.mark.parametrize("lam", [1.0, 0.5])
+def test_eq8_targets_bootstrap_from_the_slow_critic_at_the_next_state(module, lam, monkeypatch):
+    """G_t of Eq. 8 by hand from the imagined trajectory: r_{t+1} + gamma c_{t+1} ((1 - lam) V(x_{t+1}) + lam G_{t+1}),
+    G_H = V(x_H), with V the slow target critic (not the online one) read at x_{t+1} (not at x_t)."""
+    learner, replay, rng = setup(module, gae_lambda=lam, gamma=0.9)
+    with torch.no_grad():  # three different critics, each of values that vary with the state
+        for net, std in ((learner.critic, 0.5), (learner.slow_critic, 0.3), (learner.wm.reward_head, 0.3)):
+            head = net.head if hasattr(net, "head") else net
+            torch.nn.init.normal_(head[-1].weight, std=std)
+    trajs = []
+    imagine = module.imagine
+    monkeypatch.setattr(module, "imagine", lambda *a: trajs.append(imagine(*a)) or trajs[-1])
+    d = learner.imagination_batch(replay, rng)
+    (traj,) = trajs
+    H = len(traj["reward"])
+    with torch.no_grad():
+        slow = learner.slow_critic.value(traj["h"], traj["z"])  # V(x_0) .. V(x_H)
+        online = learner.critic.value(traj["h"], traj["z"])
+    assert (slow[1:] - slow[:-1]).abs().mean() > 0.05 and (slow - online).abs().mean() > 0.05
+    g, targets = slow[H], [None] * H
+    for t in reversed(range(H)):
+        g = traj["reward"][t] + 0.9 * traj["cont"][t] * ((1 - lam) * slow[t + 1] + lam * g)
+        targets[t] = g
+    assert torch.allclose(d["target"], torch.stack(targets).flatten(), atol=1e-5)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_world_model_loss_has_every_term_of_eq5_with_its_weight(module):
+    """Eq. 5: L = L_pred + 0.5 L_dyn + 0.1 L_rep, L_pred the sum of its negative log-likelihoods (state, reward,
+    continuation; macd_smac also the available actions) with weight 1; L_dyn = KL[sg(q) || p] and L_rep =
+    KL[q || sg(p)] by hand, summed over agents, free bits max(1, KL) per agent (DreamerV3); within one step, L_dyn's
+    gradient reaches the prior only, L_rep's the posterior only."""
+    learner, replay, rng = setup(module, free_nats=0.0)
+    args, wm = learner.args, learner.wm
+    assert (args.beta_dyn, args.beta_rep, module.Args().free_nats) == (0.5, 0.1, 1.0)
+    batch = replay.sample(rng, 4, 6, "cpu")
+    torch.manual_seed(5)
+    total, losses = wm.loss(batch, args)
+    pred = {"pred_state", "pred_reward", "pred_cont"} | ({"pred_avail"} if module is macd_smac else set())
+    assert set(losses) == pred | {"dyn", "rep"}
+    torch.manual_seed(5)  # the same latent samples
+    _, _, prior, post = wm.observe(batch["obs"], batch["prev_act"], batch["first"])
+    kl = (post.exp() * (post - prior)).sum((-2, -1))  # KL[q || p] per (t, b, agent)
+    assert kl.min() > 0 and torch.allclose(losses["dyn"], kl.sum(-1).mean(), rtol=1e-5)
+    assert torch.allclose(losses["rep"], kl.sum(-1).mean(), rtol=1e-5)
+    assert torch.allclose(total, sum(losses[k] for k in pred) + 0.5 * kl.sum(-1).mean() + 0.1 * kl.sum(-1).mean(),
+                          rtol=1e-5)
+    first_step = {k: v[:1] for k, v in batch.items()}  # no posterior sample feeds a later prior through h
+    for term, moved, still in (("dyn", wm.prior_net, wm.post_net), ("rep", wm.post_net, wm.prior_net)):
+        wm.zero_grad()
+        torch.manual_seed(5)
+        wm.loss(first_step, args)[1][term].backward()
+        assert moved[-1].weight.grad.abs().sum() > 0, term
+        assert still[-1].weight.grad is None or still[-1].weight.grad.abs().sum() == 0, term
+    wm.zero_grad()
+    torch.manual_seed(5)
+    floored = module.Args(**(TINY | dict(free_nats=1e3)))  # every KL under the free bits: the floor, no gradient
+    _, losses = wm.loss(batch, floored)
+    assert losses["dyn"].item() == losses["rep"].item() == 1e3 * 2  # two agents
+
+
+def test_continuous_actor_std_stays_within_its_bounds():
+    """The actor's std is min_std + (max_std - min_std) sigmoid(raw + 2) (DreamerV3's bounds, 0.1 and 1): at
+    raw -> -inf exactly the floor, at +inf the ceiling, at raw = 0 the value in between."""
+    learner = setup(macd_mamujoco)[0]
+    actor, x = learner.actor, torch.randn(8, 2, learner.wm.x_dim)
+    assert (actor.min_std, actor.max_std) == (0.1, 1.0)
+    last = actor.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        for raw, std in ((-100.0, 0.1), (100.0, 1.0), (0.0, 0.1 + 0.9 * torch.sigmoid(torch.tensor(2.0)).item())):
+            last.bias.fill_(raw)
+            assert torch.allclose(actor.dist(x).stddev, torch.full((8, 2, 2), std)), raw
+
+
+def test_discrete_actor_keeps_its_unimix_floor():
+    """macd_smac's actor mixes 1 % of the uniform distribution over the available actions (DreamerV3): however peaked
+    its logits, an available action keeps at least 0.01 / (number available), an unavailable one exactly 0."""
+    learner = setup(macd_smac)[0]
+    actor, x = learner.actor, torch.randn(8, 2, learner.wm.x_dim)
+    with torch.no_grad():
+        actor.net[-1].weight.zero_()
+        actor.net[-1].bias.copy_(torch.tensor([100.0, -100.0, -100.0]))
+        avail = torch.ones(8, 2, 3, dtype=torch.bool)
+        avail[:, 1, 2] = False
+        p = actor.log_probs(x, avail).exp()
+    assert torch.allclose(p[:, 0], torch.tensor([0.99 + 0.01 / 3, 0.01 / 3, 0.01 / 3]).expand(8, 3))
+    assert torch.allclose(p[:, 1], torch.tensor([0.99 + 0.01 / 2, 0.01 / 2, 0.0]).expand(8, 3))
+
+
+# --- the credit's signal and noise (credit/signal_agent*, noise_agent*, snr_agent*) ------------------------------
+@pytest.mark.parametrize("module", MODULES)
+def test_credit_signal_noise_by_hand(module):
+    adv = torch.tensor([[1.0, 0.0], [3.0, 0.0]])  # agent 1: no credit in either estimate
+    again = torch.tensor([[2.0, 0.0], [1.0, 0.0]])
+    signal, noise, snr = module.credit_signal_noise(adv, again)
+    # E[A A'] = (2 + 3) / 2 = 2.5; E[(A - A')^2] / 2 = (1 + 4) / 2 / 2 = 1.25
+    assert torch.allclose(signal, torch.tensor([2.5 ** 0.5, 0.0]))
+    assert torch.allclose(noise, torch.tensor([1.25 ** 0.5, 0.0]))
+    assert torch.allclose(snr, torch.tensor([2.0, 0.0]))
+    anti = module.credit_signal_noise(adv, -adv)  # estimates that disagree in sign: no signal, all noise
+    assert torch.equal(anti[0], torch.zeros(2)) and torch.allclose(anti[1][0], torch.tensor(10.0 ** 0.5))  # (4+36)/4
+
+
+class RewardIgnoresAgentOne:
+    """A world whose one imagined step sets h_i = (first action component of agent i) x u_i, u_i the step's shared
+    uniform number, and whose reward is agent 0's h alone: A_0 = a_0 u with u ~ U(0, 1), A_1 = 0. So agent 0's
+    signal power is E[a_0^2] / 4 (E[u]^2), its noise power E[a_0^2] / 12 (Var u): SNR 3."""
+    groups = 1
+
+    def img_step(self, h, z, a, uniform=None):
+        return a[..., :1] * uniform, z
+
+    def reward_cont(self, h, z):
+        return h[..., 0, 0], torch.ones(h.shape[:-2])
+
+
+class ZeroCritic:
+    def value(self, h, z):
+        return torch.zeros(h.shape[:-2])
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_credit_noise_tells_a_working_agent_from_one_without_effect(module):
+    learner, _, _ = setup(module, cf_horizon=1, credit_noise_states=4000)
+    learner.wm, learner.slow_critic = RewardIgnoresAgentOne(), ZeroCritic()
+    torch.manual_seed(0)
+    B, N = 4000, 2
+    a = torch.eye(3)[torch.randint(0, 3, (B, N))] if module is macd_smac else torch.rand(B, N, 2) * 2 - 1
+    d = {"h": torch.zeros(B, N, 1), "z": torch.zeros(B, N, 1), "a": a, "avail": torch.ones(B, N, 3, dtype=torch.bool)}
+    adv = learner.advantages(d)[0]
+    assert torch.equal(adv[:, 1], torch.zeros(B)) and adv[:, 0].abs().mean() > 0.1
+    state = torch.get_rng_state()
+    logs = learner.credit_noise(d, adv, "test")
+    assert torch.equal(torch.get_rng_state(), state)  # the run's own stream is left as it was
+    assert logs["credit/snr_agent0"] == pytest.approx(3.0, rel=0.12)
+    a0 = (a[:, 0, 0] ** 2).mean().item()
+    assert logs["credit/signal_agent0"] == pytest.approx((a0 / 4) ** 0.5, rel=0.05)
+    assert logs["credit/noise_agent0"] == pytest.approx((a0 / 12) ** 0.5, rel=0.05)
+    assert logs["credit/signal_agent1"] == logs["credit/noise_agent1"] == logs["credit/snr_agent1"] == 0.0
+    assert learner.credit_noise(d, adv, "test")["credit/snr_agent0"] != logs["credit/snr_agent0"]  # a new stream
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_credit_noise_leaves_the_run_as_it_was(module):
+    """A policy learning phase with the second estimate and one without it: the same networks afterwards and the
+    same random state; only the credit/ figures and their time are added."""
+    results = []
+    for states in (64, 0):
+        learner, replay, rng = setup(module, credit_noise_states=states, imag_epochs=2, ppo_epochs=2)
+        logs = learner.train_policy(replay, rng, times := {})
+        results.append((learner, logs, times, torch.get_rng_state()))
+    (with_, logs, times, state), (without, logs0, times0, state0) = results
+    assert "credit/snr_agent1" in logs[0] and "credit/snr_agent1" not in logs0[0] and "credit_noise" in times
+    assert "credit_noise" not in times0 and torch.equal(state, state0) and with_.noise_draws == 2
+    for part in ("actor", "critic", "slow_critic"):
+        for p, q in zip(getattr(with_, part).parameters(), getattr(without, part).parameters()):
+            assert torch.equal(p, q), part

@@ -23,7 +23,7 @@ from macd_mamujoco import (  # noqa: E402
     counterfactual_q, credit_advantage, imagine, kl_losses, lambda_return, macd_coalitions, ppo_actor_loss,
     shapley_coalitions, symexp, symlog, write_state_error,
 )
-from plot import read_run  # noqa: E402
+from plot import lazy_agents, read_run  # noqa: E402
 from test_progress import sigterm_when_shown  # noqa: E402
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
@@ -721,6 +721,32 @@ def test_plot_sums_metrics_joined_by_plus(tmp_path):
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
     _, steps, values = read_run(str(tmp_path), "a+b")
     assert steps.tolist() == [10, 20] and values.tolist() == [3.5, 7.0]
+
+
+def test_plot_per_agent_draws_a_panel_per_agent_and_marks_the_lazy_ones(tmp_path):
+    """--per-agent: --metric is a prefix, each agent i a panel of <metric><i> with its own summary; the last L agents
+    of a known-answer conf NxA+L are the lazy ones."""
+    for seed, scale in ((1, 1.0), (2, 3.0)):
+        run_dir = tmp_path / f"run{seed}"
+        run_dir.mkdir()
+        (run_dir / "args.json").write_text(json.dumps({"seed": seed, "credit": "macd", "exp_name": "x",
+                                                       "scenario": "Targets", "agent_conf": "2x2+1"}))
+        rows = [{"global_step": 10 * k, **{f"credit/snr_agent{i}": scale * i for i in range(3)}} for k in range(2)]
+        (run_dir / "metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in rows))
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), str(tmp_path / "run2"),
+                          "--metric", "credit/snr_agent", "--per-agent", "--out", str(tmp_path / "a.png")],
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    for i in range(3):  # agent i: i and 3 i, mean 2 i
+        assert f"exp_name=x: 2 runs, credit/snr_agent{i} at env steps 10: {2 * i:g} +-" in out.stdout
+    assert (tmp_path / "a.png").read_bytes()[:4] == b"\x89PNG"
+    assert list(lazy_agents({"scenario": "Targets", "agent_conf": "4x2+2"})) == [4, 5]
+    assert list(lazy_agents({"backend": "targets", "map_name": "4x5+2"})) == [4, 5]
+    assert list(lazy_agents({"scenario": "HalfCheetah", "agent_conf": "2x3"})) == []
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "run1"), "--metric",
+                          "credit/abs_adv_agent", "--per-agent", "--out", str(tmp_path / "b.png")],
+                         capture_output=True, text=True)
+    assert out.returncode == 1 and "has no 'credit/abs_adv_agent'<i>" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_state_error_normalised_by_the_variance_of_the_scored_states(tmp_path):

@@ -55,7 +55,7 @@ SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_r
           "per_agent", "LayerNormGRUCell", "normalize_advantages",
           "AgentTransformer", "Critic", "credit_advantage", "coalition_actions", "macd_coalitions",
           "shapley_coalitions", "coma_actions", "ppo_actor_loss", "critic_loss", "state_error", "write_state_error",
-          "timed", "mean_logs", "rng_states", "set_rng_states", "save_checkpoint", "load_checkpoint", "saved_args",
+          "timed", "mean_logs", "credit_signal_noise", "rng_states", "set_rng_states", "save_checkpoint", "load_checkpoint", "saved_args",
           "write_json"]
 
 
