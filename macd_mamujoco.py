@@ -109,6 +109,13 @@ class Args:
     """imagined states per imagination epoch whose advantages are computed a second time, with random numbers of an
     independent stream, to tell the credit's signal from its noise (credit/signal_agent*, noise_agent*, snr_agent*;
     docs/runs.md); the run's own random numbers stay as they were, so the run is the same with or without (0: off)"""
+    cf_critic: Literal["slow", "online"] = "slow"
+    """the critic whose V(x'_{t+H_c}) ends Eq. 9's Q: the slow EMA target critic, as Eq. 8's targets, or the online
+    one (paper silent)"""
+    actor_warmup: int = 0
+    """learning phases, from the first, in which the world model and the critic learn but the actor does not (and no
+    credit is computed): the actor trusts Eq. 9 only after the model and the critic have fit this long (paper
+    silent)"""
     cf_horizon: int = 8
     """counterfactual horizon H_c of Eq. 9 (paper Fig. 6: 8 is best). 0 = critic only: A_i = V(x'_1) - V(x'_1 with d
     for agent i) after one imagined transition, no reward term"""
@@ -184,6 +191,17 @@ class Args:
     """lowest actor std before the tanh (DreamerV3)"""
     max_std: float = 1.0
     """highest actor std before the tanh (DreamerV3)"""
+    actor_std: Literal["state", "authors"] = "state"
+    """state: the std is an output of the actor network, between --min-std and --max-std (DreamerV3); authors: one
+    learned std per agent and action entry whatever the state, 0.5 sigmoid(theta) with theta = 1 at the start (0.37,
+    never above 0.5), as the authors' MaMuJoCo actor (REFERENCE.md section 2; whether they share it across agents
+    is unverified)"""
+    actor_mean_init: Literal["default", "zero"] = "default"
+    """zero: the output layer of the actor's mean starts at zero, so that an untrained policy's mean action is the
+    box's centre in every state rather than a fixed random direction per state (paper silent)"""
+    real_actions: Literal["sampled", "greedy"] = "sampled"
+    """the actions taken in the real environment after --learning-starts: samples of the policy (DreamerV3), or its
+    mean, so that exploration happens only in imagination (the authors' MaMuJoCo worker, REFERENCE.md section 2)"""
 
     # --- network sizes (authors' MaMuJoCo config; DreamerV3 latents) ---
     hidden_dim: int = 256
@@ -196,6 +214,11 @@ class Args:
     """classes of each categorical latent"""
     mlp_layers: int = 2
     """hidden layers of every MLP head"""
+    model_agent_id: Literal["comm", "recurrent"] = "comm"
+    """where the world model is told which agent a token is: comm: as a first-layer bias of its per-agent networks
+    (observation encoder, communication block, predictors' trunk); recurrent: also as an input of the GRU, the prior
+    and the posterior, so that the recurrence itself can tell agents apart, e.g. learn that one agent's action moves
+    nothing (paper silent)"""
     gru: Literal["plain", "layernorm"] = "plain"
     """recurrent cell f of MA-RSSM: torch's GRUCell, or DreamerV3's GRU (one linear layer for all gates, then
     LayerNorm; the paper puts layer normalisation between layers)"""
@@ -226,7 +249,8 @@ def check_args(args: Args) -> None:
                 "coma_samples", "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
-                    "checkpoint_interval", "adv_eps", "credit_noise_states"]
+                    "checkpoint_interval", "adv_eps", "credit_noise_states",
+                    "actor_warmup"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -388,9 +412,12 @@ class WorldModel(nn.Module):
         self.x_dim = args.deter_dim + S * C
         self.encoder = mlp(obs_dim + n_agents, H, H, args.mlp_layers)  # per-agent embedding of o_{i,t}
         self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim)
-        self.gru = nn.GRUCell(H, args.deter_dim) if args.gru == "plain" else LayerNormGRUCell(H, args.deter_dim)
-        self.prior_net = mlp(args.deter_dim, S * C, H, 1)
-        self.post_net = mlp(args.deter_dim + H, S * C, H, 1)
+        self.recurrent_id = args.model_agent_id == "recurrent"
+        ids = n_agents if self.recurrent_id else 0  # one-hot id inputs of the GRU, prior and posterior
+        gru_in = H + ids
+        self.gru = nn.GRUCell(gru_in, args.deter_dim) if args.gru == "plain" else LayerNormGRUCell(gru_in, args.deter_dim)
+        self.prior_net = mlp(args.deter_dim + ids, S * C, H, 1)
+        self.post_net = mlp(args.deter_dim + H + ids, S * C, H, 1)
         self.trunk = AgentTransformer(self.x_dim, n_agents, H, args.pred_layers, args.heads, args.ff_dim)
         if args.world_model == "cide":  # the centralized global-state predictor p(s_t | x_t) (Sec. 3.1)
             self.state_head = mlp(H, env.state_dim, H, args.mlp_layers)
@@ -432,18 +459,25 @@ class WorldModel(nn.Module):
     def recurrent(self, h, z, a):
         """Communication block e_t = g(z_{t-1}, a_{t-1}) over agents, recurrent model h_{i,t} = f(h_{i,t-1}, e_{i,t})"""
         e = self.comm(torch.cat([z, a], -1))
+        if self.recurrent_id:  # --model-agent-id recurrent: [e_{i,t}, one-hot id of agent i]
+            e = torch.cat([e, torch.eye(self.n_agents, device=e.device).expand(*e.shape[:-1], -1)], -1)
         return self.gru(e.flatten(0, -2), h.flatten(0, -2)).view_as(h)
+
+    def prior(self, h):
+        """Logits of the transition predictor p(z_{i,t} | h_{i,t}) (with agent i's id: --model-agent-id recurrent)."""
+        return per_agent(self.prior_net, h) if self.recurrent_id else self.prior_net(h)
 
     def img_step(self, h, z, a, uniform=None):
         """One imagined step: the recurrent model, then the transition predictor z_{i,t} ~ p(z | h_{i,t})."""
         h = self.recurrent(h, z, a)
-        return h, self.sample(self.probs(self.prior_net(h)), uniform)
+        return h, self.sample(self.probs(self.prior(h)), uniform)
 
     def obs_step(self, h, z, a, embed, first):
         """One posterior step on real data; h, z, a are zeroed where an episode starts (first = 1)."""
         keep = (1.0 - first).view(-1, 1, 1)
         h = self.recurrent(h * keep, z * keep, a * keep)
-        post = self.probs(self.post_net(torch.cat([h, embed], -1)))  # representation model q(z | h, o)
+        x = torch.cat([h, embed], -1)
+        post = self.probs(per_agent(self.post_net, x) if self.recurrent_id else self.post_net(x))  # q(z | h, o)
         return h, self.sample(post), post.log()
 
     def embed(self, obs):
@@ -458,7 +492,7 @@ class WorldModel(nn.Module):
             h, z, post = self.obs_step(h, z, prev_act[t], embed[t], first[t])
             out.append((h, z, post))
         h, z, post = (torch.stack(v) for v in zip(*out))
-        return h, z, self.logits(self.prior_net(h)), post  # the prior of every step at once: it needs only h
+        return h, z, self.logits(self.prior(h)), post  # the prior of every step at once: it needs only h
 
     def features(self, h, z):
         """Centralized trunk: Transformer over all agents' x_{i,t}, mean-pooled into one system feature."""
@@ -510,15 +544,25 @@ class Actor(nn.Module):
 
     def __init__(self, args: Args, x_dim: int, n_agents: int, act_low, act_high, act_mask):
         super().__init__()
-        self.net = mlp(x_dim + n_agents, 2 * act_low.shape[-1], args.hidden_dim, args.mlp_layers)
+        A, state_std = act_low.shape[-1], args.actor_std == "state"
+        self.net = mlp(x_dim + n_agents, 2 * A if state_std else A, args.hidden_dim, args.mlp_layers)
+        # --actor-std authors: theta of std = 0.5 sigmoid(theta), one per agent and action entry
+        self.theta = None if state_std else nn.Parameter(torch.ones(n_agents, A))
+        if args.actor_mean_init == "zero":  # the mean's rows of the output layer
+            nn.init.zeros_(self.net[-1].weight[:A])
+            nn.init.zeros_(self.net[-1].bias[:A])
         self.min_std, self.max_std, self.bounded = args.min_std, args.max_std, args.actor_mean == "tanh"
         self.register_buffer("center", torch.as_tensor((act_high + act_low) / 2))
         self.register_buffer("scale", torch.as_tensor((act_high - act_low) / 2))
         self.register_buffer("mask", torch.as_tensor(act_mask))
 
     def dist(self, x):
-        mean, raw_std = per_agent(self.net, x).float().chunk(2, -1)
-        std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(raw_std + 2.0)
+        out = per_agent(self.net, x).float()
+        if self.theta is None:
+            mean, raw_std = out.chunk(2, -1)
+            std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(raw_std + 2.0)
+        else:
+            mean, std = out, (0.5 * torch.sigmoid(self.theta)).expand_as(out)
         mean = torch.tanh(mean) if self.bounded else mean
         return torch.distributions.Normal(mean, std, validate_args=False)  # NaN reaches the losses, which skip it
 
@@ -758,13 +802,15 @@ class Learner:
         self.phase = lambda text: None  # told what runs before every update (Progress.phase, which may raise Stopped)
         self.default_action = 0.0  # d of Eq. 9: the zero vector (Sec. 3.2)
         self.noise_draws = 0  # second estimates of the credit so far: each seeds its own random stream
+        self.policy_phases = 0  # policy learning phases so far (--actor-warmup)
         self.coma_width = args.coma_samples  # P: alternatives a'_i per agent in Eq. 2
 
     PARTS = ("wm", "actor", "critic", "slow_critic", "wm_opt", "actor_opt", "critic_opt")
 
     def state_dict(self):
         counters = {"ent_coef": self.ent_coef, "nonfinite": dict(self.nonfinite),
-                    "nonfinite_in_a_row": dict(self.nonfinite_in_a_row), "noise_draws": self.noise_draws}
+                    "nonfinite_in_a_row": dict(self.nonfinite_in_a_row), "noise_draws": self.noise_draws,
+                    "policy_phases": self.policy_phases}
         return {k: getattr(self, k).state_dict() for k in self.PARTS} | counters
 
     def load_state_dict(self, state):
@@ -772,7 +818,8 @@ class Learner:
             getattr(self, k).load_state_dict(state[k])
         self.ent_coef, self.nonfinite, self.nonfinite_in_a_row = (state[k] for k in ("ent_coef", "nonfinite",
                                                                                      "nonfinite_in_a_row"))
-        self.noise_draws = state.get("noise_draws", 0)  # checkpoints written before the credit noise: none yet
+        # checkpoints written before these counters existed: none yet
+        self.noise_draws, self.policy_phases = state.get("noise_draws", 0), state.get("policy_phases", 0)
 
     def step(self, name: str, opt, params, loss):
         """One gradient step; skipped, and counted, when the loss or the gradient norm is not finite. After
@@ -844,7 +891,8 @@ class Learner:
                 masks, plus, minus, weight = coalitions
                 first = coalition_actions(a, masks, self.default_action)
             with self.rollout_precision():
-                q = counterfactual_q(self.wm, self.actor, self.slow_critic, h, z, first, args.cf_horizon, args.gamma)
+                critic = self.slow_critic if args.cf_critic == "slow" else self.critic
+                q = counterfactual_q(self.wm, self.actor, critic, h, z, first, args.cf_horizon, args.gamma)
             out.append(credit_advantage(q, plus, minus, weight))
         return torch.cat(out).clone(), len(d["a"]) * branches
 
@@ -864,31 +912,35 @@ class Learner:
                 | {f"credit/snr_agent{i}": v.item() for i, v in enumerate(snr)})
 
     def ppo_update(self, d, adv, mb):
-        """Algorithm 1 lines 18-19 on one minibatch: actor by Eq. 12 plus the entropy bonus, critic by Eq. 8."""
-        args = self.args
-        logp, entropy = self.actor.log_prob_entropy(torch.cat([d["h"][mb], d["z"][mb]], -1), d["u"][mb])
-        pg_loss, ratio = ppo_actor_loss(logp, d["logp"][mb], adv[mb], args.clip_coef, d["weight"][mb])
-        ent = (d["weight"][mb, None] * entropy).sum(-1).mean()
-        self.step("actor", self.actor_opt, self.actor.parameters(), pg_loss - self.ent_coef * ent)
-        self.ent_coef *= args.ent_decay
+        """Algorithm 1 lines 18-19 on one minibatch: actor by Eq. 12 plus the entropy bonus, critic by Eq. 8; with adv
+        None (--actor-warmup), the critic alone."""
+        args, logs = self.args, {}
+        if adv is not None:
+            logp, entropy = self.actor.log_prob_entropy(torch.cat([d["h"][mb], d["z"][mb]], -1), d["u"][mb])
+            pg_loss, ratio = ppo_actor_loss(logp, d["logp"][mb], adv[mb], args.clip_coef, d["weight"][mb])
+            ent = (d["weight"][mb, None] * entropy).sum(-1).mean()
+            self.step("actor", self.actor_opt, self.actor.parameters(), pg_loss - self.ent_coef * ent)
+            self.ent_coef *= args.ent_decay
+            logs = {"losses/actor": pg_loss.item(), "losses/entropy": ent.item(),
+                    "losses/clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item()}
         v_loss = (d["weight"][mb] * critic_loss(self.critic, d["h"][mb], d["z"][mb], d["target"][mb])).mean()
         self.step("critic", self.critic_opt, self.critic.parameters(), v_loss)
         with torch.no_grad():  # slow target critic (authors' code: EMA fraction 0.02)
             for p, sp in zip(self.critic.parameters(), self.slow_critic.parameters()):
                 sp.lerp_(p, args.critic_ema)
-        return {"losses/actor": pg_loss.item(), "losses/critic": v_loss.item(), "losses/entropy": ent.item(),
-                "losses/clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item()}
+        return logs | {"losses/critic": v_loss.item()}
 
     def train_policy(self, replay: Replay, rng, times: dict):
-        """Algorithm 1 lines 12-21."""
+        """Algorithm 1 lines 12-21 (the critic alone in the first --actor-warmup phases)."""
         args, logs, rollouts = self.args, [], 0
+        warm, self.policy_phases = self.policy_phases < args.actor_warmup, self.policy_phases + 1
         for epoch in range(args.imag_epochs):
             self.phase(f"imagination {epoch + 1}/{args.imag_epochs}")
             with timed(times, "imagination"):
                 d = self.imagination_batch(replay, rng)
             for ppo_epoch in range(args.ppo_epochs):
                 stage = f"imagination {epoch + 1}/{args.imag_epochs}, PPO epoch {ppo_epoch + 1}/{args.ppo_epochs}"
-                if ppo_epoch == 0 or args.cf_every == "ppo-epoch":
+                if not warm and (ppo_epoch == 0 or args.cf_every == "ppo-epoch"):
                     with timed(times, "counterfactual"):
                         adv, n = self.advantages(d, f"{stage}: credit")
                     rollouts += n
@@ -901,10 +953,10 @@ class Learner:
                     adv, scale = normalize_advantages(adv, d["target"], args.adv_norm, args.adv_eps)
                     logs[-1]["charts/adv_scale"] = scale
                 with timed(times, "ppo"):
-                    minibatches = torch.randperm(len(adv), device=self.device).split(args.ppo_minibatch_size)
+                    minibatches = torch.randperm(len(d["a"]), device=self.device).split(args.ppo_minibatch_size)
                     for k, mb in enumerate(minibatches):
                         self.phase(f"{stage}: PPO update {k + 1}/{len(minibatches)}")
-                        logs.append(self.ppo_update(d, adv, mb))
+                        logs.append(self.ppo_update(d, None if warm else adv, mb))
         counts = {f"{k}/nonfinite_updates": n for k, n in self.nonfinite.items()}
         return logs + [{"credit/branch_rollouts": rollouts} | counts]
 
@@ -1116,7 +1168,7 @@ class Progress:
 # ---------------------------------------------------------------------------------------------------------------
 MUST_MATCH = ["scenario", "agent_conf", "agent_obsk", "world_model", "hidden_dim", "deter_dim", "stoch_groups",
               "stoch_classes", "gru", "mlp_layers", "comm_layers", "pred_layers", "critic_layers", "heads", "ff_dim",
-              "twohot_bins"]
+              "twohot_bins", "model_agent_id", "actor_std"]
 
 
 def rng_states(rng, envs) -> dict:
@@ -1164,7 +1216,7 @@ def load_checkpoint(run_dir: str, args: Args) -> dict:
         raise ValueError(f"{path} is corrupt, truncated or more than plain data ({type(e).__name__}); it cannot be "
                          "loaded") from None
     for name in MUST_MATCH:
-        if saved[name] != getattr(args, name):
+        if saved.get(name, getattr(args, name)) != getattr(args, name):  # a flag newer than the checkpoint: default
             raise ValueError(f"{path} was saved with --{name.replace('_', '-')} {saved[name]}, but this run has "
                              f"{getattr(args, name)}")
     return checkpoint
@@ -1326,7 +1378,7 @@ if __name__ == "__main__":
             first, done, ep_return, ep_len = 1.0, False, 0.0, 0
             while not done and global_step < args.total_timesteps and not progress.stop:
                 global_step += 1
-                h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first)
+                h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first, args.real_actions == "greedy")
                 if global_step <= args.learning_starts:
                     action = rng.uniform(env.act_low, env.act_high).astype(np.float32) * env.act_mask
                 obs, state, reward, terminated, truncated = env.step(action)

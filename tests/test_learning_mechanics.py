@@ -1,6 +1,7 @@
 """The mechanisms whose silent failure ruins learning, checked by hand in both scripts: the PPO ratio against the
 old policy, the entropy bonus's sign, the slow critic's EMA, the filter's reset at episode starts, the termination
 weights, the advantage normalisation and the common random numbers of the counterfactual branches."""
+import copy
 import math
 import os
 import sys
@@ -153,7 +154,7 @@ def test_cf_every_imag_epoch_computes_eq9_once_per_imagination_epoch(module):
     """--cf-every ppo-epoch (Algorithm 1) recomputes the advantages in each of the 3 PPO epochs; imag-epoch (the
     authors' SMAC learner) once per imagination epoch, and its PPO epochs all use that one computation."""
     for cf_every, computations in (("ppo-epoch", 2 * 3), ("imag-epoch", 2)):
-        learner, replay, rng = setup(module, imag_epochs=2, ppo_epochs=3, cf_every=cf_every)
+        learner, replay, rng = setup(module, imag_epochs=2, ppo_epochs=3, cf_every=cf_every, credit_noise_states=0)
         seen, advantages, updates = [], learner.advantages, learner.ppo_update
         learner.advantages = lambda d, stage: seen.append(advantages(d, stage)[0].clone()) or (seen[-1], 7)
         used = []
@@ -551,3 +552,70 @@ def test_credit_noise_leaves_the_run_as_it_was(module):
     for part in ("actor", "critic", "slow_critic"):
         for p, q in zip(getattr(with_, part).parameters(), getattr(without, part).parameters()):
             assert torch.equal(p, q), part
+
+
+# --- the levers of the credit: flags whose defaults leave MACD as it was -----------------------------------------
+@pytest.mark.parametrize("module", MODULES)
+def test_model_agent_id_recurrent_gives_the_recurrence_the_agent_id(module):
+    """--model-agent-id recurrent: agents with equal h get different priors and posteriors, and equal inputs of the
+    communication block's output give different GRU steps; by default (comm) equal h gives equal priors."""
+    for where in ("comm", "recurrent"):
+        wm = setup(module, model_agent_id=where)[0].wm
+        h = torch.randn(5, 1, wm.deter_dim).expand(5, 2, -1)  # both agents in the same state
+        with torch.no_grad():
+            prior = wm.prior(h)
+            post = wm.obs_step(h, torch.zeros(5, 2, wm.groups * wm.classes), torch.zeros(5, 2, 2 if module is
+                               macd_mamujoco else 3), torch.randn(5, 1, 32).expand(5, 2, -1), torch.zeros(5))[2]
+        differ = not torch.allclose(prior[:, 0], prior[:, 1], atol=1e-6)
+        assert differ == (where == "recurrent"), where
+        assert (wm.gru.input_size if hasattr(wm.gru, "input_size") else None) == 32 + 2 * (where == "recurrent")
+        assert wm.prior_net[0].in_features == 32 + 2 * (where == "recurrent")
+        if where == "recurrent":
+            assert not torch.allclose(post[:, 0], post[:, 1], atol=1e-6)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_actor_warmup_trains_the_critic_alone_for_its_phases(module):
+    learner, replay, rng = setup(module, actor_warmup=1, actor_lr=1e-2)
+    actor, critic = [copy.deepcopy(m.state_dict()) for m in (learner.actor, learner.critic)]
+    logs = learner.train_policy(replay, rng, times := {})
+    assert all(torch.equal(v, learner.actor.state_dict()[k]) for k, v in actor.items())  # the actor did not move
+    assert any(not torch.equal(v, learner.critic.state_dict()[k]) for k, v in critic.items())  # the critic did
+    assert "counterfactual" not in times and not any("credit/abs_adv_agent0" in r for r in logs)
+    assert all("losses/actor" not in r for r in logs) and any("losses/critic" in r for r in logs)
+    learner.train_policy(replay, rng, times := {})  # the second phase: the actor learns from Eq. 9
+    assert "counterfactual" in times and any(not torch.equal(v, learner.actor.state_dict()[k]) for k, v in actor.items())
+    assert learner.state_dict()["policy_phases"] == 2
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_cf_critic_chooses_the_critic_that_ends_eq9(module, monkeypatch):
+    for which in ("slow", "online"):
+        learner, replay, rng = setup(module, cf_critic=which)
+        d = learner.imagination_batch(replay, rng)
+        seen, q = [], module.counterfactual_q
+        monkeypatch.setattr(module, "counterfactual_q", lambda *a: seen.append(a[2]) or q(*a))
+        learner.advantages(d)
+        assert seen and all(c is (learner.slow_critic if which == "slow" else learner.critic) for c in seen)
+        monkeypatch.undo()
+
+
+def test_authors_actor_std_is_state_independent_and_at_most_one_half():
+    learner = setup(macd_mamujoco, actor_std="authors")[0]
+    actor, x = learner.actor, torch.randn(64, 2, learner.wm.x_dim) * 10
+    with torch.no_grad():
+        std = actor.dist(x).stddev
+        assert torch.allclose(std, torch.full_like(std, 0.5 * torch.sigmoid(torch.tensor(1.0)).item()))  # 0.366
+        actor.theta.fill_(100.0)
+        assert actor.dist(x).stddev.max() <= 0.5
+    assert actor.net[-1].out_features == 2 and actor.theta.shape == (2, 2)  # the mean only; theta per agent, entry
+
+
+def test_zero_mean_init_starts_every_state_at_the_centre():
+    for init in ("default", "zero"):
+        actor = setup(macd_mamujoco, actor_mean_init=init)[0].actor
+        x = torch.randn(64, 2, actor.net[0].in_features - 2) * 3
+        with torch.no_grad():
+            mean, std = actor.dist(x).mean, actor.dist(x).stddev
+        assert torch.equal(mean, torch.zeros_like(mean)) == (init == "zero")
+        assert std.std() > 1e-3  # the std's output rows keep their random init
