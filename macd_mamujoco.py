@@ -53,6 +53,10 @@ class Args:
     """with --resume: evaluate the saved policy (and --capture-video, --state-error-episodes) without training"""
     capture_video: bool = False
     """record the first episode of every evaluation to runs/<run_name>/videos/ (mp4, rendered with MUJOCO_GL=egl)"""
+    video_credit_draws: int = 8
+    """with --capture-video: the video shows beside each frame every agent's credit A_i of Eq. 9 at that step, the
+    mean of this many estimates with their own random numbers, and their std as its noise band (videos/*.credit.csv
+    holds the numbers)"""
     max_nonfinite: int = 10
     """stop the run, with a checkpoint, after this many non-finite losses or gradients of one network in a row"""
 
@@ -246,7 +250,8 @@ def check_args(args: Args) -> None:
     positive = ["total_timesteps", "max_episode_steps", "buffer_size", "model_batch_size", "seq_len", "imag_batch_size",
                 "imag_horizon", "ppo_minibatch_size", "cf_batch_size", "hidden_dim", "deter_dim", "stoch_groups",
                 "stoch_classes", "heads", "ff_dim", "twohot_bins", "comm_layers", "pred_layers", "critic_layers",
-                "coma_samples", "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite"]
+                "coma_samples", "shapley_samples", "state_error_horizon", "state_error_context", "max_nonfinite",
+                "video_credit_draws"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
                     "checkpoint_interval", "adv_eps", "credit_noise_states",
@@ -911,6 +916,17 @@ class Learner:
                 | {f"credit/noise_agent{i}": v.item() for i, v in enumerate(noise)}
                 | {f"credit/snr_agent{i}": v.item() for i, v in enumerate(snr)})
 
+    def step_credit(self, h, z, a, t: int):
+        """The --credit rule's A_i at step t of a real episode, from its state x_t (h, z: (1, N, .)) and action a_t
+        (1, N, A), for the video: --video-credit-draws estimates with random numbers of their own (seeded from --seed
+        and t; the run's stream is put back as it was). Returns their mean and std (N,) each."""
+        k = self.args.video_credit_draws
+        d = {"h": h.expand(k, -1, -1), "z": z.expand(k, -1, -1), "a": a.expand(k, -1, -1)}
+        with torch.random.fork_rng(devices=[torch.cuda.current_device()] if self.device.type == "cuda" else []):
+            torch.manual_seed(int(np.random.SeedSequence([self.args.seed, t]).generate_state(1)[0]))
+            adv = self.advantages(d, f"video credit, step {t}")[0]
+        return adv.mean(0), adv.std(0) if k > 1 else torch.zeros_like(adv[0])
+
     def ppo_update(self, d, adv, mb):
         """Algorithm 1 lines 18-19 on one minibatch: actor by Eq. 12 plus the entropy bonus, critic by Eq. 8; with adv
         None (--actor-warmup), the critic alone."""
@@ -976,10 +992,12 @@ def policy_step(wm: WorldModel, actor: Actor, h, z, obs, prev_act, first: float,
 
 
 def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_steps: int | None = None,
-                video: str | None = None):
+                video: str | None = None, credit=None):
     """One episode of the joint policy (its first max_steps steps at most), as arrays in the replay's layout:
     step t holds o_t, s_t, a_{t-1}, r_t, first_t; and the episode's known random and optimal returns (None where
-    the task has none). With `video` (a path without extension), also recorded there."""
+    the task has none). With `video` (a path without extension), also recorded there, and with `credit`
+    (Learner.step_credit) every agent's credit beside each frame (overlay_credit)."""
+    credits = []
     if video:
         env.start_recording()
     obs, state = env.reset()
@@ -988,24 +1006,29 @@ def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_ste
     ep = dict(obs=[obs], state=[state], prev_act=[prev_act], reward=[0.0], first=[1.0])
     while not done and len(ep["obs"]) <= (max_steps or math.inf):
         h, z, prev_act = policy_step(wm, actor, h, z, obs, prev_act, first, greedy)
+        if video and credit:
+            credits.append(credit(h, z, torch.as_tensor(prev_act, device=device)[None], len(credits)))
         obs, state, reward, terminated, truncated = env.step(prev_act)
         first, done = 0.0, terminated or truncated
         for k, v in zip(ep, (obs, state, prev_act, reward, first)):
             ep[k].append(v)
     if video:
-        env.save_recording(video)
+        path = env.save_recording(video)
+        if credits:
+            overlay_credit(path, *(torch.stack(c).cpu().numpy() for c in zip(*credits)))
     return {k: np.asarray(v, np.float32) for k, v in ep.items()} | {"reference": env.reference_returns()}
 
 
 def evaluate(env, wm: WorldModel, actor: Actor, episodes: int, device, video: str | None = None,
-             phase=lambda text: None):
+             phase=lambda text: None, credit=None):
     """Mean team return of the greedy joint policy over `episodes` episodes of a separate environment, and where
     the task knows its answers, the normalised return (0 = random actions, 1 = optimum); with `video`, the first
-    episode is recorded there. `phase` is told of every episode (Progress.phase)."""
+    episode is recorded there, with `credit` beside it (run_episode). `phase` is told of every episode
+    (Progress.phase)."""
     eps = []
     for e in range(episodes):
         phase(f"evaluation episode {e + 1}/{episodes}")
-        eps.append(run_episode(env, wm, actor, device, True, video=video if e == 0 else None))
+        eps.append(run_episode(env, wm, actor, device, True, video=video if e == 0 else None, credit=credit))
     returns = [ep["reward"].sum() for ep in eps]
     out = {"eval/episodic_return": float(np.mean(returns)), "eval/episodic_return_std": float(np.std(returns)),
            "eval/episodic_length": float(np.mean([len(ep["obs"]) - 1 for ep in eps]))}
@@ -1064,6 +1087,51 @@ def write_state_error(run_dir: str, errors, state_var: float, label: str):
     fig.tight_layout()
     fig.savefig(os.path.join(run_dir, "state_error.png"), dpi=120)
     plt.close(fig)
+
+
+CREDIT_PANEL = 240  # pixels of the credit panel right of each video frame
+
+
+def credit_panel(height: int, credit, noise, scale: float):
+    """The panel (height, CREDIT_PANEL, 3) beside a video frame: per agent a bar of its credit A_i from the zero line
+    (blue above 0, red below; credit / scale of the half width), a grey line over its noise band +- one std, and
+    the numbers."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", (CREDIT_PANEL, height), "white")
+    draw = ImageDraw.Draw(img)
+    mid, half, row = CREDIT_PANEL // 2, CREDIT_PANEL // 2 - 10, height / (len(credit) + 1)
+    draw.text((5, 2), "credit A_i (Eq. 9) +- noise", fill="black")
+    x = lambda v: mid + round(float(np.clip(v / scale, -1, 1)) * half)
+    for i, (a, s) in enumerate(zip(credit, noise)):
+        y = int(row * (i + 0.7))
+        draw.line([mid, y - 3, mid, y + 11], fill="black")  # the zero line
+        draw.rectangle([min(mid, x(a)), y, max(mid, x(a)), y + 8], fill=(0, 0, 255) if a >= 0 else (255, 0, 0))
+        draw.line([x(a - s), y + 11, x(a + s), y + 11], fill=(128, 128, 128), width=2)
+        draw.text((5, y + 14), f"agent {i}: {a:+.3g} +- {s:.2g}", fill="black")
+    return np.asarray(img)
+
+
+def overlay_credit(path: str, credit, noise):
+    """Rewrite the video at `path` (mp4 or gif) with credit_panel beside each frame: frame t, the state where a_t is
+    chosen, shows step t's credit (T, N) and noise (T, N); later frames an empty panel. The numbers go to
+    path.credit.csv (step, agent, credit, noise). One scale for the whole episode: bars compare across frames."""
+    import imageio.v2 as imageio
+
+    with open(path + ".credit.csv", "w") as f:
+        f.write("step,agent,credit,noise\n")
+        f.writelines(f"{t},{i},{credit[t, i]:.6g},{noise[t, i]:.6g}\n" for t in range(len(credit))
+                     for i in range(credit.shape[1]))
+    with imageio.get_reader(path) as reader:
+        meta, frames = reader.get_meta_data(), [frame[..., :3] for frame in reader]
+    scale = max(float(np.abs(credit).max() + noise.max()), 1e-8)
+    empty = np.zeros_like(credit[0])
+    frames = [np.concatenate([frame, credit_panel(frame.shape[0], *((credit[t], noise[t]) if t < len(credit)
+                                                                    else (empty, empty)), scale)], 1)
+              for t, frame in enumerate(frames)]
+    timing = {"fps": meta["fps"], "macro_block_size": 1} if path.endswith(".mp4") else {"duration": meta["duration"],
+                                                                                         "loop": 0}
+    imageio.mimwrite(path, frames, **timing)
 
 
 @contextmanager
@@ -1292,6 +1360,9 @@ if __name__ == "__main__":
     with open(os.path.join(run_dir, "command.txt"), "a") as f:  # one line per launch: resumes are appended
         f.write(shlex.join([sys.executable] + sys.argv) + "\n")
 
+    # the credit beside the video's frames; RMCO's advantage needs imagined returns, which a real step lacks
+    video_credit = learner.step_credit if args.capture_video and args.credit != "rmco" else None
+
     def video_path(name):
         os.makedirs(os.path.join(run_dir, "videos"), exist_ok=True)
         return os.path.join(run_dir, "videos", name)
@@ -1299,7 +1370,8 @@ if __name__ == "__main__":
     if args.eval_only:
         step = counters["global_step"]
         video = video_path(f"eval_only_{step}") if args.capture_video else None
-        result = {"global_step": step} | evaluate(eval_env, wm, actor, args.eval_episodes, device, video)
+        result = {"global_step": step} | evaluate(eval_env, wm, actor, args.eval_episodes, device, video,
+                                                  credit=video_credit)
         with open(os.path.join(run_dir, "eval_only.jsonl"), "a") as f:
             f.write(json.dumps(result) + "\n")
         print(json.dumps(result))
@@ -1347,7 +1419,8 @@ if __name__ == "__main__":
         counters["last_eval"] = global_step
         video = video_path(f"eval_{global_step}") if args.capture_video else None
         with progress.timed("eval"):
-            return evaluate(eval_env, wm, actor, args.eval_episodes, device, video, progress.phase), video
+            return evaluate(eval_env, wm, actor, args.eval_episodes, device, video, progress.phase,
+                            video_credit), video
 
     def log_video(video):
         if video and args.track:

@@ -19,7 +19,8 @@ sys.path.insert(0, ROOT)
 
 from envs.mamujoco import MaMuJoCo  # noqa: E402
 from macd_mamujoco import (  # noqa: E402
-    Args, Learner, Replay, TwoHot, categorical_kl, coalition_actions, coma_actions, coma_alternatives,
+    CREDIT_PANEL, Args, Learner, Replay, TwoHot, categorical_kl, coalition_actions, coma_actions, coma_alternatives,
+    credit_panel,
     counterfactual_q, credit_advantage, imagine, kl_losses, lambda_return, macd_coalitions, ppo_actor_loss,
     shapley_coalitions, symexp, symlog, write_state_error,
 )
@@ -575,6 +576,17 @@ def test_eval_only_with_video_and_state_error_on_a_saved_run(saved_run, tmp_path
     with imageio.get_reader(str(run_dir / "videos" / "eval_only_240.mp4")) as video:
         frames = [frame for frame in video]
     assert len(frames) == 81 and frames[0].ndim == 3 and frames[0].std() > 0  # reset + 80 steps, not blank
+    # the credit beside every frame: the panel drawn from the logged numbers (mp4 is lossy: close, not equal)
+    table = np.loadtxt(run_dir / "videos" / "eval_only_240.mp4.credit.csv", delimiter=",", skiprows=1)
+    assert table.shape == (80 * 2, 4) and np.isfinite(table).all() and (table[:, 3] > 0).all()
+    credit, noise = table[:, 2].reshape(80, 2), table[:, 3].reshape(80, 2)
+    scale = np.abs(credit).max() + noise.max()
+    width = frames[0].shape[1] - CREDIT_PANEL
+    for t in (0, 40):
+        panel = frames[t][:, width:].astype(float)
+        drawn = credit_panel(frames[t].shape[0], credit[t], noise[t], scale).astype(float)
+        other = credit_panel(frames[t].shape[0], -credit[t], noise[t], scale).astype(float)
+        assert np.abs(panel - drawn).mean() < 0.5 * np.abs(panel - other).mean(), t
     assert len((run_dir / "state_error.csv").read_text().splitlines()) == 6
 
 
@@ -804,3 +816,17 @@ def test_bf16_precision_autocasts_only_the_gradient_free_rollouts():
     assert all(v.dtype in (torch.float32, torch.bool) for v in d.values()) and adv.dtype == torch.float32
     learner.ppo_update(d, adv, torch.arange(len(adv)))  # ... and the updates take fp32 inputs outside it
     assert not torch.is_autocast_enabled("cpu")
+
+
+def test_credit_panel_draws_the_numbers_it_is_given():
+    """Each agent's bar runs from the centre line by credit / scale of the half width (blue above 0, red below):
+    its pixels, counted in the panel, give back the number."""
+    credit, noise, scale, height = np.array([0.5, -0.25, 0.0]), np.array([0.1, 0.1, 0.0]), 1.0, 200
+    panel = credit_panel(height, credit, noise, scale)
+    assert panel.shape == (height, CREDIT_PANEL, 3)
+    half, row = CREDIT_PANEL // 2 - 10, height / 4
+    for i, a in enumerate(credit):
+        y = int(row * (i + 0.7)) + 4  # the middle of agent i's bar
+        blue = (panel[y] == (0, 0, 255)).all(-1).sum()
+        red = (panel[y] == (255, 0, 0)).all(-1).sum()
+        assert (blue, red) == ((round(a * half) + 1, 0) if a >= 0 else (0, round(-a * half) + 1)), i

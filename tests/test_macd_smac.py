@@ -55,7 +55,7 @@ SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_r
           "per_agent", "LayerNormGRUCell", "normalize_advantages",
           "AgentTransformer", "Critic", "credit_advantage", "coalition_actions", "macd_coalitions",
           "shapley_coalitions", "coma_actions", "ppo_actor_loss", "critic_loss", "state_error", "write_state_error",
-          "timed", "mean_logs", "credit_signal_noise", "rng_states", "set_rng_states", "save_checkpoint", "load_checkpoint", "saved_args",
+          "timed", "mean_logs", "credit_signal_noise", "credit_panel", "overlay_credit", "rng_states", "set_rng_states", "save_checkpoint", "load_checkpoint", "saved_args",
           "write_json"]
 
 
@@ -443,7 +443,7 @@ def test_sigterm_mid_iteration_then_resume_reproduces_the_run_then_eval_video(tm
     """A run stopped by SIGTERM during a training iteration (40 model updates) stops before the next update with
     the checkpoint of the battle end before it; resumed, it redoes that iteration and its metrics are those of an
     uninterrupted run of the same seed (JAX keys, torch, numpy and the win-rate window all restored). Then
-    --eval-only records a gif."""
+    --eval-only records a gif, with the agents' credit beside each frame."""
     flags = [*TINY_FLAGS, "--total-timesteps", "130", "--model-epochs", "40", "--save-model"]
     assert run_script(tmp_path / "a", *flags).returncode == 0
     proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "macd_smac.py"), "--runs-dir",
@@ -461,11 +461,15 @@ def test_sigterm_mid_iteration_then_resume_reproduces_the_run_then_eval_video(tm
     out = subprocess.run(script + ["--eval-only", "--eval-episodes", "1", "--capture-video"], capture_output=True,
                          text=True, cwd=ROOT, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
-    (video,) = (b / "videos").iterdir()
+    video, table = sorted((b / "videos").iterdir())  # the gif and its credit's numbers
     from PIL import Image
 
     steps = json.loads((b / "eval_only.jsonl").read_text())
     with Image.open(video) as gif:
         assert video.suffix == ".gif" and gif.n_frames >= 2
+        frames = gif.n_frames
+    credit = np.loadtxt(table, delimiter=",", skiprows=1, ndmin=2)  # step, agent, credit, noise
+    assert table.name == video.name + ".credit.csv" and np.isfinite(credit).all()
+    assert credit.shape == ((frames - 1) * 3, 4) and set(credit[:, 1]) == {0, 1, 2}  # 3m: a row per step and agent
     # the run ended inside a battle: the checkpoint, and so the evaluation, is from the last battle end
     assert steps["global_step"] == max(r["global_step"] for r in metrics(a) if "charts/episodic_return" in r)
