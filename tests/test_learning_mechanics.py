@@ -619,3 +619,23 @@ def test_zero_mean_init_starts_every_state_at_the_centre():
             mean, std = actor.dist(x).mean, actor.dist(x).stddev
         assert torch.equal(mean, torch.zeros_like(mean)) == (init == "zero")
         assert std.std() > 1e-3  # the std's output rows keep their random init
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_step_credit_of_the_video_leaves_the_run_as_it_was(module):
+    """The video's credit at one real step: --video-credit-draws estimates of the same state and action, their mean
+    and std per agent; the run's random stream is put back, and the same step gives the same numbers."""
+    learner = setup(module, video_credit_draws=6)[0]
+    wm, N = learner.wm, 2
+    h = torch.randn(1, N, wm.deter_dim)
+    z = wm.sample(wm.probs(torch.randn(1, N, wm.groups * wm.classes)))
+    a = torch.eye(3)[torch.tensor([[0, 2]])] if module is macd_smac else torch.rand(1, N, 2)
+    extra = (torch.ones(1, N, 3, dtype=torch.bool),) if module is macd_smac else ()
+    with torch.no_grad():
+        for head in (wm.reward_head, learner.slow_critic.head):  # not the zero init: credit of order 1
+            torch.nn.init.normal_(head[-1].weight, std=0.3)
+    state = torch.get_rng_state()
+    mean, std = learner.step_credit(h, z, a, 3, *extra)
+    assert torch.equal(torch.get_rng_state(), state) and mean.shape == std.shape == (N,) and (std > 0).all()
+    again = learner.step_credit(h, z, a, 3, *extra)
+    assert torch.equal(mean, again[0]) and not torch.equal(mean, learner.step_credit(h, z, a, 4, *extra)[0])
