@@ -247,8 +247,7 @@ def check_args(args: Args) -> None:
                 "video_credit_draws"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
-                    "checkpoint_interval", "adv_eps", "credit_noise_states",
-                    "actor_warmup"]
+                    "checkpoint_interval", "adv_eps", "credit_noise_states", "actor_warmup"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -420,8 +419,7 @@ class WorldModel(nn.Module):
         self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim)
         self.recurrent_id = args.model_agent_id == "recurrent"
         ids = n_agents if self.recurrent_id else 0  # one-hot id inputs of the GRU, prior and posterior
-        gru_in = H + ids
-        self.gru = nn.GRUCell(gru_in, args.deter_dim) if args.gru == "plain" else LayerNormGRUCell(gru_in, args.deter_dim)
+        self.gru = (nn.GRUCell if args.gru == "plain" else LayerNormGRUCell)(H + ids, args.deter_dim)
         self.prior_net = mlp(args.deter_dim + ids, S * C, H, 1)
         self.post_net = mlp(args.deter_dim + H + ids, S * C, H, 1)
         self.trunk = AgentTransformer(self.x_dim, n_agents, H, args.pred_layers, args.heads, args.ff_dim)
@@ -931,7 +929,7 @@ class Learner:
         (1, N, A), for the video: --video-credit-draws estimates with random numbers of their own (seeded from --seed
         and t; the run's stream is put back as it was). Returns their mean and std (N,) each."""
         k = self.args.video_credit_draws
-        d = {"h": h.expand(k, -1, -1), "z": z.expand(k, -1, -1), "a": a.expand(k, -1, -1), "avail": avail.expand(k, -1, -1)}
+        d = {key: v.expand(k, -1, -1) for key, v in (("h", h), ("z", z), ("a", a), ("avail", avail))}
         with torch.random.fork_rng(devices=[torch.cuda.current_device()] if self.device.type == "cuda" else []):
             torch.manual_seed(int(np.random.SeedSequence([self.args.seed, t]).generate_state(1)[0]))
             adv = self.advantages(d, f"video credit, step {t}")[0]
@@ -942,7 +940,8 @@ class Learner:
         None (--actor-warmup), the critic alone."""
         args, logs = self.args, {}
         if adv is not None:
-            logp, entropy = self.actor.log_prob_entropy(torch.cat([d["h"][mb], d["z"][mb]], -1), d["u"][mb], d["avail"][mb])
+            logp, entropy = self.actor.log_prob_entropy(torch.cat([d["h"][mb], d["z"][mb]], -1), d["u"][mb],
+                                                        d["avail"][mb])
             pg_loss, ratio = ppo_actor_loss(logp, d["logp"][mb], adv[mb], args.clip_coef, d["weight"][mb])
             ent = (d["weight"][mb, None] * entropy).sum(-1).mean()
             self.step("actor", self.actor_opt, self.actor.parameters(), pg_loss - self.ent_coef * ent)

@@ -584,7 +584,8 @@ def test_actor_warmup_trains_the_critic_alone_for_its_phases(module):
     assert "counterfactual" not in times and not any("credit/abs_adv_agent0" in r for r in logs)
     assert all("losses/actor" not in r for r in logs) and any("losses/critic" in r for r in logs)
     learner.train_policy(replay, rng, times := {})  # the second phase: the actor learns from Eq. 9
-    assert "counterfactual" in times and any(not torch.equal(v, learner.actor.state_dict()[k]) for k, v in actor.items())
+    assert "counterfactual" in times
+    assert any(not torch.equal(v, learner.actor.state_dict()[k]) for k, v in actor.items())
     assert learner.state_dict()["policy_phases"] == 2
 
 

@@ -406,9 +406,9 @@ def test_real_actions_greedy_takes_the_policy_mean_in_the_real_environment(tmp_p
     here the box's centre exactly (an untrained actor with --actor-mean-init zero; no learning phase falls in the
     run); sampled actions (the default) are not."""
     flags = ["--scenario", "Targets", "--agent-conf", "2x2", "--total-timesteps", "50", "--max-episode-steps", "20",
-             "--learning-starts", "20", "--train-every", "1000", "--eval-interval", "0", "--save-model", "--actor-mean-init", "zero",
-             "--hidden-dim", "32", "--deter-dim", "32", "--stoch-groups", "4", "--stoch-classes", "4", "--heads", "2",
-             "--ff-dim", "64"]
+             "--learning-starts", "20", "--train-every", "1000", "--eval-interval", "0", "--save-model",
+             "--actor-mean-init", "zero", "--hidden-dim", "32", "--deter-dim", "32", "--stoch-groups", "4",
+             "--stoch-classes", "4", "--heads", "2", "--ff-dim", "64"]
     for real in ("greedy", "sampled"):
         out = run_script(tmp_path / real, *flags, "--real-actions", real)
         assert out.returncode == 0, out.stderr[-3000:]
