@@ -81,9 +81,11 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def matmul_peak(dtype, device) -> float:
-    """GFLOP/s of a matrix product on the device (2048^3 on the CPU with all of torch's threads, 8192^3 on a GPU)."""
+def matmul_peak(dtype, device, quick: bool = False) -> float:
+    """GFLOP/s of a matrix product on the device (2048^3 on the CPU with all of torch's threads, 8192^3 on a GPU;
+    with quick, a quarter of the size: a CPU without bf16 units, AVX2 only, takes 13 s a 2048^3 bf16 product)."""
     n, reps = (8192, 20) if device.type == "cuda" else (2048, 5)
+    n = n // 4 if quick else n
     a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
     for _ in range(2):
         a @ b
@@ -223,8 +225,8 @@ def main(bench: Bench):
     if bench.cuda and not torch.cuda.is_available():
         sys.exit("error: --cuda given but torch sees no GPU")
     device = torch.device("cuda" if bench.cuda else "cpu")
-    peak32 = matmul_peak(torch.float32, device)
-    peak16 = matmul_peak(torch.bfloat16, device)
+    peak32 = matmul_peak(torch.float32, device, bench.quick)
+    peak16 = matmul_peak(torch.bfloat16, device, bench.quick)
     peak = peak16 if bench.precision == "bf16" else peak32
     where = torch.cuda.get_device_name() if bench.cuda else f"CPU, {torch.get_num_threads()} threads"
     print(f"torch {torch.__version__}, {where}, precision {bench.precision}; matmul peak "
