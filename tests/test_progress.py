@@ -62,11 +62,13 @@ def test_every_update_is_reported_and_a_stop_lands_between_two(module, progress_
     a = learner.args  # H * B imagined states (B = start states: batch x sequence length), one rollout per branch
     n, branches = a.imag_horizon * a.imag_batch_size * a.seq_len, len(module.macd_coalitions(2)[0])
     chunks, minibatches = math.ceil(n / (40 // branches)), math.ceil(n / 5)
+    noise_chunks = math.ceil(min(a.credit_noise_states, n) / (40 // branches))  # the credit's second estimate
     stage = "imagination 1/1, PPO epoch 2/2"
     assert texts[:3] == [f"model update {k}/3" for k in (1, 2, 3)] and texts[3] == "imagination 1/1"
     assert f"{stage}: credit, chunk {chunks}/{chunks}" in texts
+    assert f"imagination 1/1, PPO epoch 1/2: credit noise, chunk {noise_chunks}/{noise_chunks}" in texts
     assert texts[-1] == f"{stage}: PPO update {minibatches}/{minibatches}"
-    assert len(texts) == 3 + 1 + 2 * (chunks + minibatches)
+    assert len(texts) == 3 + 1 + 2 * (chunks + minibatches) + noise_chunks
     # a stop asked for after the first model update: the second never runs
     progress = progress_of(module, 0)
     steps_before = learner.wm_opt.state_dict()["state"][0]["step"].item()
