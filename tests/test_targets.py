@@ -100,16 +100,22 @@ def test_discrete_targets():
 
 
 # --- learning: short runs that a broken learner fails ------------------------------------------------------------
-def learning_run(tmp_path, script, *flags, metric="eval/normalized_return", env=None):
-    """Train on the grid file's small known-answer settings (results/known_answer/*.yaml) for a short budget;
-    return the last evaluation's normalised return. `env`: variables set for the run (default: one thread)."""
+def learning_runs(runs, metric="eval/normalized_return", env=None):
+    """Train on the grid file's small known-answer settings (results/known_answer/*.yaml) for a short budget, the
+    runs side by side, each (tmp_path, script, *flags) on one thread; return each run's last evaluation's
+    normalised return. `env`: variables set for the runs (default: one thread)."""
     env = dict(os.environ, **(env or {"OMP_NUM_THREADS": "1"}))  # float sums depend on the thread count
-    out = subprocess.run([sys.executable, os.path.join(ROOT, script), "--runs-dir", str(tmp_path), *flags],
-                         capture_output=True, text=True, cwd=ROOT, timeout=900, env=env)
-    assert out.returncode == 0, out.stderr[-3000:]
-    (run_dir,) = tmp_path.iterdir()
-    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    return [r for r in rows if metric in r][-1][metric]
+    procs = [subprocess.Popen([sys.executable, os.path.join(ROOT, script), "--runs-dir", str(tmp_path), *flags],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
+             for tmp_path, script, *flags in runs]
+    scores = []
+    for (tmp_path, *_), proc in zip(runs, procs):
+        err = proc.communicate(timeout=900)[1]
+        assert proc.returncode == 0, err[-3000:]
+        (run_dir,) = tmp_path.iterdir()
+        rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+        scores.append([r for r in rows if metric in r][-1][metric])
+    return scores
 
 
 def readme_learning_check(readme: str):
@@ -124,17 +130,18 @@ def readme_learning_check(readme: str):
 
 
 def test_readme_learning_check_gives_the_figures_it_states_and_learns(tmp_path):
-    """README's learning check exactly as written (2 agents, 3 actions, 1000 env steps, about a minute a seed), for
-    each seed whose figure README states: the run is deterministic once its variables pin the arithmetic, so its
-    greedy normalised return must be the stated one to the rounding of two decimals; a changed random stream fails
-    here and names the documents to update. And the greedy MACD policy must be well above random (0): with the
-    advantages' sign flipped, or each agent given the other's advantage, it is not (docs/known_answer.md)."""
+    """README's learning check exactly as written (2 agents, 3 actions, 1000 env steps, about a minute a seed, the
+    seeds side by side), for each seed whose figure README states: the run is deterministic once its variables pin
+    the arithmetic, so its greedy normalised return must be the stated one to the rounding of two decimals; a changed
+    random stream fails here and names the documents to update. And the greedy MACD policy must be well above random
+    (0): with the advantages' sign flipped, or each agent given the other's advantage, it is not
+    (docs/known_answer.md)."""
     with open(os.path.join(ROOT, "README.md")) as f:
         variables, (python, script, *flags), figures = readme_learning_check(f.read())
     assert python == "python" and script == "macd_smac.py" and flags[-2] == "--seed", flags[-2:]
     assert variables.get("OMP_NUM_THREADS") == "1" and len(figures) >= 2, (variables, figures)
-    scores = {seed: learning_run(tmp_path / seed, script, *flags[:-2], "--seed", seed, env=variables,
-                                 metric="eval/greedy_normalized_return") for seed in figures}
+    runs = [(tmp_path / seed, script, *flags[:-2], "--seed", seed) for seed in figures]  # both cores, one each
+    scores = dict(zip(figures, learning_runs(runs, "eval/greedy_normalized_return", variables)))
     moved = {f"--seed {seed}": (figures[seed], round(scores[seed], 4)) for seed in figures
              if abs(scores[seed] - figures[seed]) > 0.005 + 1e-9}
     assert not moved, (f"README's learning check states / now gives {moved}: update its figures in README.md and "
@@ -150,7 +157,7 @@ def test_continuous_targets_run_logs_normalized_return_and_lazy_credit(tmp_path)
             "--seq-len", "8", "--imag-epochs", "1", "--imag-batch-size", "2", "--imag-horizon", "3", "--ppo-epochs", "1",
             "--hidden-dim", "32", "--deter-dim", "32", "--stoch-groups", "4", "--stoch-classes", "4", "--heads", "2",
             "--ff-dim", "64", "--cf-horizon", "2"]
-    score = learning_run(tmp_path, "macd_mamujoco.py", *tiny)
+    (score,) = learning_runs([(tmp_path, "macd_mamujoco.py", *tiny)])
     assert -3 < score < 1.5
     (run_dir,) = tmp_path.iterdir()
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
