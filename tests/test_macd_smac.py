@@ -1,3 +1,4 @@
+import functools
 import glob
 import inspect
 import json
@@ -56,12 +57,15 @@ SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_r
           "credit_advantage", "coalition_actions", "macd_coalitions", "shapley_coalitions", "coma_actions",
           "ppo_actor_loss", "critic_loss", "state_error", "write_state_error", "timed", "mean_logs",
           "credit_signal_noise", "credit_panel", "overlay_credit", "rng_states", "set_rng_states",
-          "save_checkpoint", "load_checkpoint", "saved_args", "write_json"]
+          "save_checkpoint", "load_checkpoint", "saved_args", "write_json", "Learner.state_dict",
+          "Learner.load_state_dict", "Learner.step", "Learner.rollout_precision", "Learner.train_model",
+          "Learner.credit_noise", "Learner.train_policy"]
 
 
 @pytest.mark.parametrize("name", SHARED)
 def test_shared_parts_are_identical_to_the_letter(name):
-    assert inspect.getsource(getattr(macd_mamujoco, name)) == inspect.getsource(getattr(macd_smac, name))
+    part = lambda module: functools.reduce(getattr, name.split("."), module)  # "Learner.step": a method
+    assert inspect.getsource(part(macd_mamujoco)) == inspect.getsource(part(macd_smac))
 
 
 # --- the environment wrapper -------------------------------------------------------------------------------------
