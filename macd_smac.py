@@ -909,16 +909,20 @@ class Learner:
             out.append(credit_advantage(q, plus, minus, weight))
         return torch.cat(out).clone(), len(d["a"]) * branches
 
+    def advantages_apart(self, d, stage: str, key: list):
+        """advantages(d) with random numbers of a stream of their own, seeded from --seed and `key`; the run's stream
+        is put back as it was, so the run is the same with or without this call."""
+        with torch.random.fork_rng(devices=[torch.cuda.current_device()] if self.device.type == "cuda" else []):
+            torch.manual_seed(int(np.random.SeedSequence([self.args.seed, *key]).generate_state(1)[0]))
+            return self.advantages(d, stage)[0]
+
     def credit_noise(self, d, adv, stage: str):
         """The credit/ figures of the advantages `adv` (H*B, N) that the PPO epochs use: on --credit-noise-states of
-        the imagined states, evenly spaced, the --credit rule once more with random numbers of a stream of its own
-        (seeded from --seed and a counter; the run's stream is put back as it was), then credit_signal_noise."""
+        the imagined states, evenly spaced, the --credit rule once more apart (the stream's key: a counter), then
+        credit_signal_noise."""
         idx = torch.linspace(0, len(adv) - 1, min(self.args.credit_noise_states, len(adv)), device=adv.device).long()
-        seed = int(np.random.SeedSequence([self.args.seed, self.noise_draws]).generate_state(1)[0])
+        again = self.advantages_apart({k: v[idx] for k, v in d.items()}, f"{stage}: credit noise", [self.noise_draws])
         self.noise_draws += 1
-        with torch.random.fork_rng(devices=[torch.cuda.current_device()] if self.device.type == "cuda" else []):
-            torch.manual_seed(seed)
-            again = self.advantages({k: v[idx] for k, v in d.items()}, f"{stage}: credit noise")[0]
         signal, noise, snr = credit_signal_noise(adv[idx], again)
         return ({f"credit/signal_agent{i}": v.item() for i, v in enumerate(signal)}
                 | {f"credit/noise_agent{i}": v.item() for i, v in enumerate(noise)}
@@ -926,13 +930,11 @@ class Learner:
 
     def step_credit(self, h, z, a, t: int, avail):
         """The --credit rule's A_i at step t of a real episode, from its state x_t (h, z: (1, N, .)) and action a_t
-        (1, N, A), for the video: --video-credit-draws estimates with random numbers of their own (seeded from --seed
-        and t; the run's stream is put back as it was). Returns their mean and std (N,) each."""
+        (1, N, A), for the video: --video-credit-draws estimates computed apart (the stream's key: t, and 1 so that it
+        is never a credit-noise stream's). Returns their mean and std (N,) each."""
         k = self.args.video_credit_draws
         d = {key: v.expand(k, -1, -1) for key, v in (("h", h), ("z", z), ("a", a), ("avail", avail))}
-        with torch.random.fork_rng(devices=[torch.cuda.current_device()] if self.device.type == "cuda" else []):
-            torch.manual_seed(int(np.random.SeedSequence([self.args.seed, t]).generate_state(1)[0]))
-            adv = self.advantages(d, f"video credit, step {t}")[0]
+        adv = self.advantages_apart(d, f"video credit, step {t}", [t, 1])
         return adv.mean(0), adv.std(0) if k > 1 else torch.zeros_like(adv[0])
 
     def ppo_update(self, d, adv, mb):

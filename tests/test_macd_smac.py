@@ -59,7 +59,7 @@ SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_r
           "credit_signal_noise", "credit_panel", "overlay_credit", "rng_states", "set_rng_states",
           "save_checkpoint", "load_checkpoint", "saved_args", "write_json", "Learner.state_dict",
           "Learner.load_state_dict", "Learner.step", "Learner.rollout_precision", "Learner.train_model",
-          "Learner.credit_noise", "Learner.train_policy"]
+          "Learner.credit_noise", "Learner.advantages_apart", "Learner.train_policy"]
 
 
 @pytest.mark.parametrize("name", SHARED)
