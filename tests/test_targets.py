@@ -105,13 +105,16 @@ def learning_runs(runs, metric="eval/normalized_return", env=None):
     runs side by side, each (tmp_path, script, *flags) on one thread; return each run's last evaluation's
     normalised return. `env`: variables set for the runs (default: one thread)."""
     env = dict(os.environ, **(env or {"OMP_NUM_THREADS": "1"}))  # float sums depend on the thread count
-    procs = [subprocess.Popen([sys.executable, os.path.join(ROOT, script), "--runs-dir", str(tmp_path), *flags],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env)
-             for tmp_path, script, *flags in runs]
+    logs = [tmp_path.with_suffix(".stderr") for tmp_path, *_ in runs]  # files: a full pipe would stall a run
+    procs = []
+    for (tmp_path, script, *flags), log in zip(runs, logs):
+        with log.open("w") as err:  # the child keeps its own copy of the handle
+            procs.append(subprocess.Popen([sys.executable, os.path.join(ROOT, script), "--runs-dir", str(tmp_path),
+                                           *flags], stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT, env=env))
     scores = []
-    for (tmp_path, *_), proc in zip(runs, procs):
-        err = proc.communicate(timeout=900)[1]
-        assert proc.returncode == 0, err[-3000:]
+    for (tmp_path, *_), proc, log in zip(runs, procs, logs):
+        proc.wait(timeout=900)
+        assert proc.returncode == 0, log.read_text()[-3000:]
         (run_dir,) = tmp_path.iterdir()
         rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
         scores.append([r for r in rows if metric in r][-1][metric])
