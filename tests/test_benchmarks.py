@@ -96,3 +96,55 @@ def test_bench_rollout_times_one_chunk_and_the_parts():
     out = subprocess.run([sys.executable, script, "--parts"], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.count("latent sample, Gumbel-max") == 2 and out.stdout.count("scaled_dot_product_attention") == 2
+
+
+def test_model_credit_true_credit_by_hand():
+    """The known answer the model's credit is measured against: agent 0 at 0 with its target at 0.5 moves a full
+    step (0.25) towards it, so its credit is -0.25 - (-0.5) = 0.25; at 0.9 the box clips the step to 0.1 (credit
+    0.1); the lazy agent 1 gets exactly 0 whatever it does."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import torch
+    from model_credit import true_credit
+    import macd_mamujoco as macd
+    pos, goal = torch.tensor([[[0.0], [0.5]], [[0.9], [0.5]]]), torch.tensor([[[0.5], [0.0]], [[1.0], [0.0]]])
+    first = macd.coalition_actions(torch.ones(2, 2, 1), macd.macd_coalitions(2)[0], 0.0)
+    assert torch.allclose(true_credit(pos, goal, first, active=1), torch.tensor([[0.25, 0.0], [0.1, 0.0]]))
+
+
+def test_model_credit_prints_a_row_per_update_count_and_refuses_bad_input():
+    script = os.path.join(ROOT, "benchmarks", "model_credit.py")
+    out = subprocess.run([sys.executable, script, "--updates", "0", "3", "--data-steps", "60", "--draws", "2",
+                          "--hidden-dim", "16", "--deter-dim", "16", "--ff-dim", "32"], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    rows = [line.split("|")[1:-1] for line in out.stdout.splitlines() if line[:3] in ("| 0", "| 3")]
+    assert [r[0].strip() for r in rows] == ["0", "3"] and all(len(r) == 9 for r in rows)
+    assert float(rows[0][2]) == 0.0  # the reward head starts at zero: no credit before the first update
+    bad = subprocess.run([sys.executable, script, "--updates", "5", "1"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "ascending --updates" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_model_credit_reads_a_runs_checkpoint_and_decomposes_its_credit(tmp_path):
+    """--run: the model and replay of a Targets run (--save-model), then Eq. 9 in full and without the bootstrap,
+    and the replay's cross-agent action correlation; a directory without a checkpoint is refused in one line."""
+    tiny = ["--hidden-dim", "16", "--deter-dim", "16", "--stoch-groups", "4", "--stoch-classes", "4", "--ff-dim",
+            "32", "--comm-layers", "1", "--heads", "2"]
+    run = subprocess.run([sys.executable, os.path.join(ROOT, "macd_mamujoco.py"), "--scenario", "Targets",
+                          "--agent-conf", "2x2+1", "--total-timesteps", "100", "--learning-starts", "50",
+                          "--train-every", "50", "--eval-interval", "100", "--eval-episodes", "1", "--seq-len", "8",
+                          "--model-epochs", "2", "--model-batch-size", "4", "--imag-epochs", "1", "--imag-batch-size",
+                          "2", "--imag-horizon", "3", "--ppo-epochs", "1", "--ppo-minibatch-size", "16",
+                          "--cf-horizon", "2", "--save-model", "--runs-dir", str(tmp_path), *tiny],
+                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    (run_dir,) = tmp_path.iterdir()
+    script = os.path.join(ROOT, "benchmarks", "model_credit.py")
+    out = subprocess.run([sys.executable, script, "--run", str(run_dir), "--updates", "0", "--draws", "2"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "(100 steps)" in out.stdout and "| 0 |" in out.stdout
+    assert "H_c = 2, in full: lazy / working" in out.stdout and "H_c = 2, rewards alone: lazy / working" in out.stdout
+    assert len(out.stdout.split("mean correlation per fifth, oldest first): ")[1].split()) == 5
+    empty = subprocess.run([sys.executable, script, "--run", str(tmp_path)], capture_output=True, text=True,
+                           timeout=120)
+    assert empty.returncode != 0 and "Traceback" not in empty.stderr and "args.json" in empty.stderr
