@@ -241,13 +241,21 @@ def main(p: Plot) -> None:
     xlabel = "imagination horizon" if p.metric in STATE_ERROR else "env steps"
     ylabel = {"state_error": "global-state MSE", "state_error_nmse": "global-state MSE / state variance"}.get(
         p.metric, p.metric)
-    lazy = lazy_agents(loaded[0][2])
+    lazy, per_agent = lazy_agents(loaded[0][2]), []
     for i, (ax, metric, (groups, evaluated, _)) in enumerate(zip(axes.flat, metrics, loaded)):
-        for line in robust_statistics(draw(ax, p, metric, groups, evaluated, xlabel), p.bootstrap_reps):
+        per_agent.append(draw(ax, p, metric, groups, evaluated, xlabel))
+        for line in robust_statistics(per_agent[-1], p.bootstrap_reps):
             print(line)
         title = (f"agent {i}" + (" (lazy: no effect)" if i in lazy else "")) if p.per_agent else p.title or metric
         ax.set(xlabel=xlabel, ylabel=ylabel if i % cols == 0 else None, title=title)
     axes[0][0].legend()
+    if p.per_agent and lazy:  # the known answer: a lazy agent's credit is 0 (the issue's "at most 0.2 of theirs")
+        for label in per_agent[0]:
+            ratio = (np.mean([per_agent[i][label] for i in lazy], 0)
+                     / np.mean([per_agent[i][label] for i in range(len(metrics)) if i not in lazy], 0))
+            (m,), (c,) = mean_and_ci(ratio[:, None])
+            print(f"{label}: lazy / working agents' {p.metric}<i>, per run: {' '.join(f'{r:.2f}' for r in ratio)}; "
+                  f"mean {m:.3g}" + (f" +- {c:.3g}" if len(ratio) > 1 else ""))
     if p.per_agent:
         fig.suptitle(p.title or f"{p.metric}<i>")
     fig.tight_layout()

@@ -769,6 +769,8 @@ def test_plot_per_agent_draws_a_panel_per_agent_and_marks_the_lazy_ones(tmp_path
     assert out.returncode == 0, out.stderr
     for i in range(3):  # agent i: i and 3 i, mean 2 i
         assert f"exp_name=x: 2 runs, credit/snr_agent{i} at env steps 10: {2 * i:g} +-" in out.stdout
+    # the lazy agent 2 over the working agents 0 and 1: 2 / 0.5 in both runs (scale cancels)
+    assert "exp_name=x: lazy / working agents' credit/snr_agent<i>, per run: 4.00 4.00; mean 4 +- 0" in out.stdout
     assert (tmp_path / "a.png").read_bytes()[:4] == b"\x89PNG"
     assert list(lazy_agents({"scenario": "Targets", "agent_conf": "4x2+2"})) == [4, 5]
     assert list(lazy_agents({"backend": "targets", "map_name": "4x5+2"})) == [4, 5]
