@@ -52,6 +52,11 @@ class Probe:
     run: str | None = None
     """a Targets run directory with a checkpoint: its model and replay instead of fresh ones (then --data-steps and
     the script's flags are not used)"""
+    fresh: bool = False
+    """with --run: a newly initialised model on the run's replay (what that data teaches, apart from the run's path;
+    the Eq. 9 lines, which describe the run's own networks, are left out)"""
+    skip_oldest: int = 0
+    """with --run: leave out the replay's oldest steps (the first episodes' actions, correlated across agents)"""
 
 
 class ZeroCritic:
@@ -104,7 +109,8 @@ def measure(wm, actor, batch, active: int, cf_horizon: int, draws: int, seed: in
 
 
 def main(argv):
-    probe_flags = [a for a in argv if a.split("=")[0] in ("--updates", "--data-steps", "--draws", "--run")]
+    probe_flags = [a for a in argv if a.split("=")[0] in ("--updates", "--data-steps", "--draws", "--run",
+                                                              "--fresh", "--skip-oldest")]
     split = max((argv.index(a) for a in probe_flags), default=-1)  # the probe's flags first, then the script's
     while split + 1 < len(argv) and not argv[split + 1].startswith("--"):
         split += 1
@@ -125,13 +131,32 @@ def main(argv):
     env = macd.make_env(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
     learner = macd.Learner(args, env, torch.device("cpu"))
     if checkpoint:
-        learner.load_state_dict(checkpoint["learner"])
-        replay = macd.Replay(args.buffer_size, env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
-        replay.load_state_dict(checkpoint["replay"])
-        data = f"the replay and model of {probe.run} ({replay.size} steps)"
+        if not probe.fresh:
+            learner.load_state_dict(checkpoint["learner"])
+        replay, whole = (macd.Replay(args.buffer_size, env.n_agents, env.obs_dim, env.act_dim, env.state_dim)
+                         for _ in range(2))
+        whole.load_state_dict(checkpoint["replay"])
+        kept = {k: v[probe.skip_oldest:].clone() for k, v in checkpoint["replay"].items()}
+        if probe.skip_oldest:
+            kept["first"][0] = 1.0  # the oldest kept step starts a sequence: no action before it
+        replay.load_state_dict(kept)
+        data = (f"the replay ({whole.size} steps; trained on all but the oldest {probe.skip_oldest}) and "
+                f"{'a fresh model' if probe.fresh else 'the model'} of {probe.run}")
     else:
         replay, data = fill_replay(macd, args, env, rng)[0], f"{probe.data_steps} random steps"
-    batch = replay.sample(np.random.default_rng(args.seed + 1), 64, args.seq_len, "cpu")
+        whole = replay
+    batch = whole.sample(np.random.default_rng(args.seed + 1), 64, args.seq_len, "cpu")  # measured on all of it
+    if checkpoint and not probe.fresh:  # Eq. 9 as the run computed it, before any update here
+        d = learner.imagination_batch(whole, np.random.default_rng(args.seed + 2))
+        first = macd.coalition_actions(d["a"], macd.macd_coalitions(env.n_agents)[0], learner.default_action)
+        with torch.inference_mode():
+            q = macd.counterfactual_q(learner.wm, learner.actor, ZeroCritic(), d["h"], d["z"], first, args.cf_horizon,
+                                      args.gamma)
+        for name, adv in (("in full", learner.advantages(d)[0]), ("rewards alone", q[:, :1] - q[:, 1:])):
+            m = adv.abs().mean(0)
+            print(f"Eq. 9 on {len(adv)} imagined states, H_c = {args.cf_horizon}, {name}: lazy / working mean |A| "
+                  f"{m[env.active:].mean() / m[:env.active].mean():.2f} ({m[env.active:].mean():.4f} / "
+                  f"{m[:env.active].mean():.4f})")
     print(f"Targets {args.agent_conf}, {data}, seed {args.seed}; reward credit of the first "
           f"step (working | lazy | lazy / working | true working | corr. with truth), H_c = {args.cf_horizon} rewards "
           "only (lazy / working), prior moved by an agent's own default action (own latent / others', working / lazy)")
@@ -147,16 +172,6 @@ def main(argv):
         row = measure(learner.wm, learner.actor, batch, env.active, args.cf_horizon, probe.draws, args.seed)
         print(f"| {target} | {row} |", flush=True)
     if checkpoint:
-        d = learner.imagination_batch(replay, np.random.default_rng(args.seed + 2))
-        first = macd.coalition_actions(d["a"], macd.macd_coalitions(env.n_agents)[0], learner.default_action)
-        with torch.inference_mode():
-            q = macd.counterfactual_q(learner.wm, learner.actor, ZeroCritic(), d["h"], d["z"], first, args.cf_horizon,
-                                      args.gamma)
-        for name, adv in (("in full", learner.advantages(d)[0]), ("rewards alone", q[:, :1] - q[:, 1:])):
-            m = adv.abs().mean(0)
-            print(f"Eq. 9 on {len(adv)} imagined states, H_c = {args.cf_horizon}, {name}: lazy / working mean |A| "
-                  f"{m[env.active:].mean() / m[:env.active].mean():.2f} ({m[env.active:].mean():.4f} / "
-                  f"{m[:env.active].mean():.4f})")
         act, first = checkpoint["replay"]["prev_act"].numpy(), checkpoint["replay"]["first"].numpy()
         corr = []
         for part in np.array_split(np.arange(len(act)), 5):

@@ -142,7 +142,7 @@ def test_model_credit_reads_a_runs_checkpoint_and_decomposes_its_credit(tmp_path
     out = subprocess.run([sys.executable, script, "--run", str(run_dir), "--updates", "0", "--draws", "2"],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "(100 steps)" in out.stdout and "| 0 |" in out.stdout
+    assert "the replay (100 steps; trained on all but the oldest 0)" in out.stdout and "| 0 |" in out.stdout
     assert "H_c = 2, in full: lazy / working" in out.stdout and "H_c = 2, rewards alone: lazy / working" in out.stdout
     assert len(out.stdout.split("mean correlation per fifth, oldest first): ")[1].split()) == 5
     empty = subprocess.run([sys.executable, script, "--run", str(tmp_path)], capture_output=True, text=True,
