@@ -249,7 +249,7 @@ def main(p: Plot) -> None:
         title = (f"agent {i}" + (" (lazy: no effect)" if i in lazy else "")) if p.per_agent else p.title or metric
         ax.set(xlabel=xlabel, ylabel=ylabel if i % cols == 0 else None, title=title)
     axes[0][0].legend()
-    if p.per_agent and lazy:  # the known answer: a lazy agent's credit is 0 (the "at most 0.2 of theirs")
+    if p.per_agent and lazy:  # the known answer: a lazy agent's credit is 0; docs/known_answer.md states this ratio
         for label in per_agent[0]:
             ratio = (np.mean([per_agent[i][label] for i in lazy], 0)
                      / np.mean([per_agent[i][label] for i in range(len(metrics)) if i not in lazy], 0))

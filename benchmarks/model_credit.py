@@ -10,10 +10,10 @@ its `extra:` line; flags given here come after it and win), on Targets 4x2+2 unl
 replay of --data-steps steps of uniformly random actions is filled once; then the world model alone is trained, and
 after each number of --updates it is measured on the posterior states of 64 fixed replayed sequences, each with a
 fresh uniformly random joint action a and the branches of Eq. 9 ({d, a_-i} for every agent i):
-- reward credit: r'(a) - r'({d, a_-i}) of the first imagined step (mean over 8 latent draws, common random numbers
-  as in the script), its mean |.| for the working and the lazy agents, their ratio (the truth: 0) and its
+- reward credit: r'(a) - r'({d, a_-i}) of the first imagined step (mean over --draws latent draws, common random
+  numbers as in the script), its mean |.| for the working and the lazy agents, their ratio (the truth: 0) and its
   correlation with the true difference of the working agents' rewards (the truth: 1); `H_c` the same over
-  --cf-horizon steps of the untrained actor, rewards only (no critic, so no bootstrap);
+  --cf-horizon steps of the actor (untrained; with --run, the run's), rewards only (no critic, so no bootstrap);
 - latent change: how far agent i's default action moves the prior p(z | h) of its own latent and of the other
   agents' (total variation summed over the latent groups, mean over agents): a lazy agent's should be 0.
 With --run, the world model and the replay are a Targets run's (its checkpoint, written with --save-model): what the
@@ -66,6 +66,23 @@ class ZeroCritic:
         return torch.zeros(h.shape[:-2], device=h.device)
 
 
+def lazy_over_working(x, active: int) -> float:
+    """Mean of x (N,) over the lazy agents (the last N - active) over its mean over the working ones."""
+    return (x[active:].mean() / x[:active].mean()).item() if len(x) > active else float("nan")
+
+
+def action_correlation(act, first, active: int, parts: int = 5) -> list[float]:
+    """The mean correlation of a lazy agent's action with a working agent's (same entry, same step) in each of
+    `parts` consecutive parts of a replay's actions act (T, N, A), leaving out the steps that start an episode
+    (first = 1: no previous action)."""
+    out = []
+    for part in np.array_split(np.arange(len(act)), parts):
+        x = act[part][first[part] == 0]
+        c = np.corrcoef(x.reshape(len(x), -1).T).reshape(*act.shape[1:], *act.shape[1:])  # (N, A, N, A)
+        out.append(float(np.nanmean(np.einsum("iaja->ija", c)[active:, :active])))
+    return out
+
+
 def true_credit(pos, goal, first, active: int):
     """The true Eq. 9 credit of one step: r(branch 0) - r(branch i+1), r = -mean_i |clip(p_i + STEP a_i) - g_i| over
     the active agents. pos, goal: (B, N, A); first: (B, N+1, N, A). Returns (B, N); lazy agents get exactly 0."""
@@ -96,15 +113,12 @@ def measure(wm, actor, batch, active: int, cf_horizon: int, draws: int, seed: in
     moved = 0.5 * (prior[:, 1:] - prior[:, :1]).abs().sum(-1).sum(-1).mean(0)  # (branch agent i, latent of agent j)
     own, others = moved.diagonal(), (moved.sum(1) - moved.diagonal()) / max(N - 1, 1)
     work, lazy = slice(0, active), slice(active, N)
-
-    def ratio(x):
-        return (x[lazy].mean() / x[work].mean()).item() if N > active else float("nan")
-
     m, m_h = adv.abs().mean(0), adv_h.abs().mean(0)
     with np.errstate(invalid="ignore", divide="ignore"):  # nan while the reward head (zero at the start) is constant
         corr = np.mean([np.corrcoef(adv[:, i], true[:, i])[0, 1] for i in range(active)])
-    return (f"{m[work].mean():.4f} | {m[lazy].mean():.4f} | {ratio(m):.2f} | {true[:, work].abs().mean():.4f} | "
-            f"{corr:.2f} | {ratio(m_h):.2f} | {own[work].mean():.3f} / {own[lazy].mean():.3f} | "
+    return (f"{m[work].mean():.4f} | {m[lazy].mean():.4f} | {lazy_over_working(m, active):.2f} | "
+            f"{true[:, work].abs().mean():.4f} | {corr:.2f} | {lazy_over_working(m_h, active):.2f} | "
+            f"{own[work].mean():.3f} / {own[lazy].mean():.3f} | "
             f"{others[work].mean():.3f} / {others[lazy].mean():.3f}")
 
 
@@ -124,8 +138,8 @@ def main(argv):
         checkpoint = macd.load_checkpoint(probe.run, args) if probe.run else None
     except ValueError as e:
         sys.exit(f"error: {e}")
-    if args.scenario != "Targets" or sorted(probe.updates) != probe.updates:
-        sys.exit("error: the probe needs --scenario Targets and ascending --updates")
+    if args.scenario != "Targets" or args.credit != "macd" or sorted(probe.updates) != probe.updates:
+        sys.exit("error: the probe needs --scenario Targets, --credit macd (Eq. 9) and ascending --updates")
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     env = macd.make_env(args.scenario, args.agent_conf, args.agent_obsk, args.max_episode_steps)
@@ -155,7 +169,7 @@ def main(argv):
         for name, adv in (("in full", learner.advantages(d)[0]), ("rewards alone", q[:, :1] - q[:, 1:])):
             m = adv.abs().mean(0)
             print(f"Eq. 9 on {len(adv)} imagined states, H_c = {args.cf_horizon}, {name}: lazy / working mean |A| "
-                  f"{m[env.active:].mean() / m[:env.active].mean():.2f} ({m[env.active:].mean():.4f} / "
+                  f"{lazy_over_working(m, env.active):.2f} ({m[env.active:].mean():.4f} / "
                   f"{m[:env.active].mean():.4f})")
     print(f"Targets {args.agent_conf}, {data}, seed {args.seed}; reward credit of the first "
           f"step (working | lazy | lazy / working | true working | corr. with truth), H_c = {args.cf_horizon} rewards "
@@ -172,12 +186,8 @@ def main(argv):
         row = measure(learner.wm, learner.actor, batch, env.active, args.cf_horizon, probe.draws, args.seed)
         print(f"| {target} | {row} |", flush=True)
     if checkpoint:
-        act, first = checkpoint["replay"]["prev_act"].numpy(), checkpoint["replay"]["first"].numpy()
-        corr = []
-        for part in np.array_split(np.arange(len(act)), 5):
-            x = act[part][first[part] == 0]  # (T, N, A); an episode's first step has no previous action
-            c = np.corrcoef(x.reshape(len(x), -1).T).reshape(env.n_agents, env.act_dim, env.n_agents, env.act_dim)
-            corr.append(np.nanmean(np.einsum("iaja->ija", c)[env.active:, :env.active]))
+        corr = action_correlation(checkpoint["replay"]["prev_act"].numpy(), checkpoint["replay"]["first"].numpy(),
+                                  env.active)
         print("the replay's actions, lazy with working agents' (mean correlation per fifth, oldest first): "
               + " ".join(f"{c:+.2f}" for c in corr))
 

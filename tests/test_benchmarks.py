@@ -111,6 +111,25 @@ def test_model_credit_true_credit_by_hand():
     assert torch.allclose(true_credit(pos, goal, first, active=1), torch.tensor([[0.25, 0.0], [0.1, 0.0]]))
 
 
+def test_model_credit_action_correlation_by_hand():
+    """A lazy agent (2) that copies working agent 0's first entry and working agent 1's second: its correlations
+    with (agent 0, agent 1) are (1, ~0) on entry 0 and (~0, 1) on entry 1, mean ~0.5 in each part; with the second
+    negated, ~0. Episode starts (first = 1) are left out: there the copies are made to disagree."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import numpy as np
+    from model_credit import action_correlation
+    act = np.random.default_rng(0).normal(size=(2000, 3, 2))
+    act[:, 0, 1] = act[:, 0, 0] + 0.1 * act[:, 0, 1]  # agent 0's entries move together: only the same entry counts
+    act[:, 2, 0], act[:, 2, 1] = act[:, 0, 0], act[:, 1, 1]
+    first = np.zeros(2000)
+    first[::10] = 1
+    act[::10, 2] = -act[::10, :2].sum(1)  # would lower the correlation if the episode starts were counted
+    assert np.allclose(action_correlation(act, first, active=2), 0.5, atol=0.05)
+    assert len(action_correlation(act, first, active=2, parts=4)) == 4
+    act[:, 2, 1] = -act[:, 1, 1]
+    assert np.allclose(action_correlation(act, first, active=2), 0.0, atol=0.05)
+
+
 def test_model_credit_prints_a_row_per_update_count_and_refuses_bad_input():
     script = os.path.join(ROOT, "benchmarks", "model_credit.py")
     out = subprocess.run([sys.executable, script, "--updates", "0", "3", "--data-steps", "60", "--draws", "2",
