@@ -350,11 +350,32 @@ def mlp(inp: int, out: int, hidden: int, layers: int, zero_out: bool = False) ->
     return nn.Sequential(*mods)
 
 
-def per_agent(net: nn.Sequential, x):
+def per_agent(net: nn.Sequential, x, latent: tuple[int, int, int] | None = None):
     """net([x_i, one-hot id of agent i]) for per-agent inputs x (..., N, D): parameters are shared across agents.
-    The id's columns of the first layer's weight are added as a per-agent bias instead of concatenated (same sum)."""
+    The id's columns of the first layer's weight are added as a per-agent bias instead of concatenated (same sum);
+    latent = (start, S, C): x holds a latent z from column start on (latent_linear)."""
     first, n = net[0], x.shape[-2]
-    return net[1:](F.linear(x, first.weight[:, :-n], first.bias) + first.weight[:, -n:].T)
+    return net[1:](latent_linear(x, first.weight[:, :-n], first.bias, latent) + first.weight[:, -n:].T)
+
+
+def latent_linear(x, weight, bias, latent: tuple[int, int, int] | None):
+    """F.linear(x, weight, bias) for x whose columns start .. start + S*C hold a latent z of S one-hot groups of C
+    classes (latent = (start, S, C)). In inference mode (the rollouts and acting, where every z is a sample: one 1
+    per group, or all 0 where an episode starts) z's block of the product is the sum of the S weight columns that
+    z selects: S additions a row instead of S*C multiply-adds, the same sum up to float rounding."""
+    if latent is None or not torch.is_inference_mode_enabled():
+        return F.linear(x, weight, bias)
+    start, S, C = latent
+    stop = start + S * C
+    # z's class in each group, counted from 1 (0: the group is all 0), by one product with a (S, S*C) matrix
+    classes = torch.block_diag(*[torch.arange(1, C + 1, dtype=x.dtype, device=x.device)] * S)
+    index = F.linear(x[..., start:stop], classes).long() + (C + 1) * torch.arange(S, device=x.device)
+    table = F.pad(weight[:, start:stop].T.unflatten(0, (S, C)), (0, 0, 1, 0)).flatten(0, 1)  # a zero row per group
+    out = F.embedding_bag(index.flatten(0, -2), table, mode="sum").view(*x.shape[:-1], -1)
+    for cols in (slice(0, start), slice(stop, x.shape[-1])):  # the columns before and after z
+        if cols.stop > cols.start:
+            out = F.linear(x[..., cols], weight[:, cols]) + out
+    return out + bias
 
 
 class LayerNormGRUCell(nn.Module):
@@ -377,8 +398,10 @@ class AgentTransformer(nn.Module):
     """Transformer encoder over the N agent tokens (Sec. 3.1): (..., N, inp) -> (..., N, dim). No dropout: the
     authors' 0.1 would make imagined rollouts differ between train and eval modes, and DreamerV3 uses none."""
 
-    def __init__(self, inp: int, n_agents: int, dim: int, layers: int, heads: int, ff: int):
+    def __init__(self, inp: int, n_agents: int, dim: int, layers: int, heads: int, ff: int,
+                 latent: tuple[int, int, int] | None = None):
         super().__init__()
+        self.latent = latent  # where the tokens hold a latent z (per_agent)
         self.embed = nn.Sequential(nn.Linear(inp + n_agents, dim), nn.LayerNorm(dim), nn.SiLU())
         layer = nn.TransformerEncoderLayer(dim, heads, ff, dropout=0.0, activation=F.silu, batch_first=True,
                                            norm_first=True)
@@ -387,7 +410,7 @@ class AgentTransformer(nn.Module):
     def forward(self, x):
         """The encoder's pre-norm layers written out (its parameters, its arithmetic): faster for a few tokens than
         the general path of nn.TransformerEncoderLayer, which reshapes for padding masks and nested tensors."""
-        e = per_agent(self.embed, x)
+        e = per_agent(self.embed, x, self.latent)
         for layer in self.encoder.layers:
             e = e + self.attention(layer.self_attn, layer.norm1(e))
             e = e + layer.linear2(F.silu(layer.linear1(layer.norm2(e))))
@@ -415,13 +438,15 @@ class WorldModel(nn.Module):
         self.unimix, self.world_model = args.unimix, args.world_model
         self.x_dim = args.deter_dim + S * C
         self.encoder = mlp(obs_dim + n_agents, H, H, args.mlp_layers)  # per-agent embedding of o_{i,t}
-        self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim)
+        self.latent = (args.deter_dim, S, C)  # where x = [h, z] holds z (per_agent)
+        self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim,
+                                     (0, S, C))
         self.recurrent_id = args.model_agent_id == "recurrent"
         ids = n_agents if self.recurrent_id else 0  # one-hot id inputs of the GRU, prior and posterior
         self.gru = (nn.GRUCell if args.gru == "plain" else LayerNormGRUCell)(H + ids, args.deter_dim)
         self.prior_net = mlp(args.deter_dim + ids, S * C, H, 1)
         self.post_net = mlp(args.deter_dim + H + ids, S * C, H, 1)
-        self.trunk = AgentTransformer(self.x_dim, n_agents, H, args.pred_layers, args.heads, args.ff_dim)
+        self.trunk = AgentTransformer(self.x_dim, n_agents, H, args.pred_layers, args.heads, args.ff_dim, self.latent)
         if args.world_model == "cide":  # the centralized global-state predictor p(s_t | x_t) (Sec. 3.1)
             self.state_head = mlp(H, env.state_dim, H, args.mlp_layers)
         else:  # MACD-DIDE (Sec. 4.2): local-observation predictors p(o_{i,t} | x_{i,t}), shared by the agents
@@ -511,7 +536,7 @@ class WorldModel(nn.Module):
         observations mapped onto the state entries they copy."""
         if self.world_model == "cide":
             return symexp(self.state_head(self.features(h, z)))
-        return symexp(per_agent(self.obs_head, torch.cat([h, z], -1))).flatten(-2) @ self.obs_to_state
+        return symexp(per_agent(self.obs_head, torch.cat([h, z], -1), self.latent)).flatten(-2) @ self.obs_to_state
 
     def loss(self, batch, args: Args):
         """Eq. 5/6: L_pred + beta_dyn L_dyn + beta_rep L_rep, averaged over (T, B)."""
@@ -521,7 +546,7 @@ class WorldModel(nn.Module):
         if self.world_model == "cide":  # -ln p(s_t | x_t): unit Gaussian in symlog space
             pred = {"pred_state": 0.5 * (self.state_head(f) - symlog(batch["state"])).pow(2).sum(-1).mean()}
         else:  # -sum_i ln p(o_{i,t} | x_{i,t}), the same Gaussian, padded entries left out
-            err = per_agent(self.obs_head, torch.cat([h, z], -1)) - symlog(batch["obs"])
+            err = per_agent(self.obs_head, torch.cat([h, z], -1), self.latent) - symlog(batch["obs"])
             pred = {"pred_obs": 0.5 * (err.pow(2) * self.obs_mask).sum((-2, -1)).mean()}
         losses = pred | {
             "pred_reward": self.twohot.loss(self.reward_head(f), batch["reward"]).mean(),
@@ -549,6 +574,7 @@ class Actor(nn.Module):
         super().__init__()
         A, state_std = act_low.shape[-1], args.actor_std == "state"
         self.net = mlp(x_dim + n_agents, 2 * A if state_std else A, args.hidden_dim, args.mlp_layers)
+        self.latent = (args.deter_dim, args.stoch_groups, args.stoch_classes)  # where x = [h, z] holds z
         # --actor-std authors: theta of std = 0.5 sigmoid(theta), one per agent and action entry
         self.theta = None if state_std else nn.Parameter(torch.ones(n_agents, A))
         if args.actor_mean_init == "zero":  # the mean's rows of the output layer
@@ -560,7 +586,7 @@ class Actor(nn.Module):
         self.register_buffer("mask", torch.as_tensor(act_mask))
 
     def dist(self, x):
-        out = per_agent(self.net, x).float()
+        out = per_agent(self.net, x, self.latent).float()
         if self.theta is None:
             mean, raw_std = out.chunk(2, -1)
             std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(raw_std + 2.0)
@@ -591,7 +617,8 @@ class Critic(nn.Module):
 
     def __init__(self, args: Args, x_dim: int, n_agents: int):
         super().__init__()
-        self.trunk = AgentTransformer(x_dim, n_agents, args.hidden_dim, args.critic_layers, args.heads, args.ff_dim)
+        self.trunk = AgentTransformer(x_dim, n_agents, args.hidden_dim, args.critic_layers, args.heads, args.ff_dim,
+                                      (args.deter_dim, args.stoch_groups, args.stoch_classes))
         self.head = mlp(args.hidden_dim, args.twohot_bins, args.hidden_dim, args.mlp_layers, zero_out=True)
         self.twohot = TwoHot(args.twohot_bins, args.twohot_range)
 
@@ -830,7 +857,7 @@ class Learner:
         opt.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_(params, self.args.max_grad_norm)
-        if torch.isfinite(loss) and torch.isfinite(grad_norm):
+        if torch.isfinite(loss) & torch.isfinite(grad_norm):  # one host synchronisation
             opt.step()
             self.nonfinite_in_a_row[name] = 0
             return
@@ -851,7 +878,8 @@ class Learner:
             batch = replay.sample(rng, args.model_batch_size, args.seq_len, self.device)
             total, losses = self.wm.loss(batch, args)
             self.step("model", self.wm_opt, self.wm.parameters(), total)
-            logs.append({f"losses/model_{k}": v.item() for k, v in losses.items()} | {"losses/model": total.item()})
+            values = torch.stack([total, *losses.values()]).tolist()  # read at once: one host synchronisation
+            logs.append(dict(zip(["losses/model", *(f"losses/model_{k}" for k in losses)], values)))
         return logs
 
     def imagination_batch(self, replay: Replay, rng):

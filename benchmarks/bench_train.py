@@ -1,5 +1,5 @@
-"""Training-speed harness: each phase of Algorithm 1 at the scripts' default (paper) settings, against this machine's
-matrix-multiply peak, in one run.
+"""Training-speed harness: each phase of Algorithm 1 at the scripts' default (paper) settings, against the machine's
+matrix-multiply peak, measured in each case's own process (this machine's speed drifts between minutes).
 
     python benchmarks/bench_train.py                 # every case (about 15 minutes on 2 CPU cores)
     python benchmarks/bench_train.py --quick         # a smoke test of the harness, under 2 minutes
@@ -63,7 +63,8 @@ class Bench:
     """the scripts' flags on top of their defaults, for every case: what a grid's configuration costs, e.g.
     --flags="--hidden-dim 128 --imag-batch-size 4" (the iteration is scaled to their schedule)"""
     compare_precision: bool = False
-    """instead of the cases: bf16 against fp32 advantages on the same imagined states and random numbers"""
+    """instead of the cases: bf16 (and the plain products of latent_linear) against fp32 advantages on the same
+    imagined states and random numbers"""
     baseline: tuple[str, ...] = ()
     """other checkouts (an older commit's worktree, prepared as docs/performance.md says): every case also runs with
     their scripts, right after this checkout's, and the ratios of the default iterations are printed"""
@@ -103,6 +104,18 @@ def flops(fn) -> float:
     return counter.get_total_flops()
 
 
+def build(macd, env_name: str, flags: list[str]):
+    """The script's Args (its defaults, then flags) on env_name (a SMAX map, or scenario/agent_conf) and the env."""
+    args = tyro.cli(macd.Args, args=flags)
+    if macd.__name__ == "macd_smac":
+        args = replace(args, map_name=env_name)
+        macd.check_args(args)  # sets the map's Table 1 budget
+        return args, macd.make_env(env_name, "smax", 0)
+    scenario, conf = env_name.split("/")
+    args = replace(args, scenario=scenario, agent_conf=conf)
+    return args, macd.make_env(scenario, conf, args.agent_obsk, args.max_episode_steps)
+
+
 def measure(bench: Bench, case: str) -> dict:
     from time_iteration import fill_replay  # this checkout's helper; it puts this checkout first on sys.path
 
@@ -112,15 +125,7 @@ def measure(bench: Bench, case: str) -> dict:
     script, env_name, credit, hc = case.split(":")
     discrete = script == "smac"
     macd = __import__(f"macd_{script}")
-    defaults = tyro.cli(macd.Args, args=shlex.split(bench.flags))
-    if discrete:
-        defaults = replace(defaults, map_name=env_name)
-        macd.check_args(defaults)  # sets the map's Table 1 budget
-        env = macd.make_env(env_name, "smax", 0)
-    else:
-        scenario, conf = env_name.split("/")
-        defaults = replace(defaults, scenario=scenario, agent_conf=conf)
-        env = macd.make_env(scenario, conf, defaults.agent_obsk, defaults.max_episode_steps)
+    defaults, env = build(macd, env_name, shlex.split(bench.flags))
     args = replace(defaults, credit=credit, cf_horizon=int(hc), precision=bench.precision,
                    imag_batch_size=bench.imag_batch_size, imag_epochs=1, ppo_epochs=1, model_epochs=bench.model_updates)
     rng = np.random.default_rng(0)
@@ -147,6 +152,7 @@ def measure(bench: Bench, case: str) -> dict:
             h, z, first = *learner.wm.initial(1, device), 1.0
     collect_sps = bench.collect_steps / (time.perf_counter() - t0)
 
+    peak = matmul_peak(torch.bfloat16 if bench.precision == "bf16" else torch.float32, device, bench.quick)
     batch = replay.sample(rng, args.model_batch_size, args.seq_len, device)
     model_flop = flops(lambda: learner.wm.loss(batch, args)[0].backward())
     times = {}
@@ -176,7 +182,7 @@ def measure(bench: Bench, case: str) -> dict:
                  * times["imagination"], "credit": defaults.imag_epochs * credit_epochs * scale * times["credit"],
                  "ppo": defaults.imag_epochs * defaults.ppo_epochs * scale * times["ppo"]}
     bytes_per_step = sum(v[0].nbytes for v in replay.data.values())
-    return {"case": case, "N": env.n_agents, "collect_sps": collect_sps, "model_update_ms": 1000 * per_update,
+    return {"case": case, "N": env.n_agents, "peak_gflops": peak, "collect_sps": collect_sps, "model_update_ms": 1000 * per_update,
             "model_gflops": model_flop / per_update / 1e9, "imagination_ms": 1000 * times["imagination"],
             "credit_ms": 1000 * times["credit"], "credit_gflops": credit_flop / times["credit"] / 1e9 if rollouts else 0,
             "ppo_ms": 1000 * times["ppo"], "iteration_s": iteration, "branch_rollouts": rollouts,
@@ -186,31 +192,43 @@ def measure(bench: Bench, case: str) -> dict:
 
 
 def compare_precision():
-    """Eq. 9 advantages of HalfCheetah 2x3 at the defaults (600 imagined states of one replayed sequence, a world
-    model after 30 updates on random-action data) in bf16 and fp32 with the same random numbers, against two fp32
-    computations with different random numbers (the Monte-Carlo noise of the rollouts)."""
-    import macd_mamujoco as macd
+    """Eq. 9 advantages at the defaults (600 imagined states of one replayed sequence, a world model after 30 updates
+    on real random-action data, reward and critic output layers drawn at random), HalfCheetah 2x3 and SMAX 2s3z: against fp32, bf16 with the same random numbers, fp32
+    with other random numbers (the Monte-Carlo noise of the rollouts), and fp32 with the latent's products as plain
+    matrix products instead of gathers (latent_linear), the same random numbers."""
+    import torch.nn.functional as F
     from time_iteration import fill_replay
 
-    env = macd.make_env("HalfCheetah", "2x3", 0, 1000)
-    args = macd.Args(imag_batch_size=1, model_epochs=30)
-    rng = np.random.default_rng(0)
-    replay, _ = fill_replay(macd, args, env, rng)
-    torch.manual_seed(0)
-    learner = macd.Learner(args, env, torch.device("cpu"))
-    learner.train_model(replay, rng)
-    d = learner.imagination_batch(replay, rng)
-    adv = {}
-    for precision, seed in (("fp32", 1), ("bf16", 1), ("fp32", 2)):
-        learner.args = replace(args, precision=precision)
-        torch.manual_seed(seed)
-        t0 = time.perf_counter()
-        adv[precision, seed] = learner.advantages(d)[0].flatten()
-        print(f"{precision}, random numbers {seed}: {time.perf_counter() - t0:.2f} s")
-    ref = adv["fp32", 1]
-    for name, other in (("bf16, same random numbers", adv["bf16", 1]), ("fp32, other random numbers", adv["fp32", 2])):
-        print(f"{name}: difference {100 * (other - ref).std() / ref.std():.0f} % of the advantages' std, correlation "
-              f"{torch.corrcoef(torch.stack([ref, other]))[0, 1]:.2f}, same sign {100 * ((other > 0) == (ref > 0)).float().mean():.0f} %")
+    for script, env_name in (("mamujoco", "HalfCheetah/2x3"), ("smac", "2s3z")):
+        macd = __import__(f"macd_{script}")
+        args, env = build(macd, env_name, ["--imag-batch-size", "1", "--model-epochs", "30"])
+        rng = np.random.default_rng(0)
+        replay, _ = fill_replay(macd, args, env, rng)
+        torch.manual_seed(0)
+        learner = macd.Learner(args, env, torch.device("cpu"))
+        learner.train_model(replay, rng)
+        with torch.no_grad():  # Q of order 0.1, not 0: the zero-initialised heads predict about 0 on SMAX's random data
+            for head in (learner.wm.reward_head, learner.slow_critic.head):
+                torch.nn.init.normal_(head[-1].weight, std=0.01)
+        d = {k: v[:600] for k, v in learner.imagination_batch(replay, rng).items()}
+        gathers, adv = macd.latent_linear, {}
+        plain = lambda x, weight, bias, latent: F.linear(x, weight, bias)  # noqa: E731
+        for name, precision, seed, linear in (("fp32", "fp32", 1, gathers), ("bf16, same random numbers", "bf16", 1, gathers),
+                                              ("fp32, other random numbers", "fp32", 2, gathers),
+                                              ("plain products, same random numbers", "fp32", 1, plain)):
+            learner.args, macd.latent_linear = replace(args, precision=precision), linear
+            torch.manual_seed(seed)
+            t0 = time.perf_counter()
+            adv[name] = learner.advantages(d)[0].flatten()
+            print(f"{env_name}, {name}: {time.perf_counter() - t0:.2f} s")
+        macd.latent_linear = gathers
+        ref = adv.pop("fp32")
+        for name, other in adv.items():
+            diff = other - ref
+            print(f"{env_name}, {name}: difference {100 * diff.std() / ref.std():.0f} % of the advantages' std (at most "
+                  f"{diff.abs().max():.1e}; {int((diff.abs() > 1e-6).sum())} of {len(diff)} agent-states apart by more "
+                  f"than 1e-6), correlation {torch.corrcoef(torch.stack([ref, other]))[0, 1]:.2f}, same sign "
+                  f"{100 * ((other > 0) == (ref > 0)).float().mean():.0f} %")
 
 
 def main(bench: Bench):
@@ -224,21 +242,17 @@ def main(bench: Bench):
     bench = replace(bench, cases=bench.cases or FULL)
     if bench.cuda and not torch.cuda.is_available():
         sys.exit("error: --cuda given but torch sees no GPU")
-    device = torch.device("cuda" if bench.cuda else "cpu")
-    peak32 = matmul_peak(torch.float32, device, bench.quick)
-    peak16 = matmul_peak(torch.bfloat16, device, bench.quick)
-    peak = peak16 if bench.precision == "bf16" else peak32
     where = torch.cuda.get_device_name() if bench.cuda else f"CPU, {torch.get_num_threads()} threads"
-    print(f"torch {torch.__version__}, {where}, precision {bench.precision}; matmul peak "
-          f"fp32 {peak32:.0f} GFLOP/s, bf16 {peak16:.0f} GFLOP/s")
-    print("| case | N | collect steps/s | model update ms (GFLOP/s, % peak) | imagination ms | credit ms "
+    print(f"torch {torch.__version__}, {where}, precision {bench.precision}; matmul peak measured in each case's "
+          "own process, just before its world-model updates (% peak is against it)")
+    print("| case | N | matmul peak GFLOP/s | collect steps/s | model update ms (GFLOP/s, % peak) | imagination ms | credit ms "
           "(GFLOP/s, % peak) | PPO ms | default iteration s (model / imag / credit / PPO) | peak RSS GB | "
           "replay B/step |" + (" (peak memory: GPU)" if bench.cuda else ""))
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     runs = {code: {case: [] for case in bench.cases} for code in [None, *bench.baseline]}  # code -> case -> rounds
     flags = ["--precision", bench.precision, "--imag-batch-size", str(bench.imag_batch_size), "--model-updates",
              str(bench.model_updates), "--collect-steps", str(bench.collect_steps), f"--flags={bench.flags}",
-             *["--cuda"] * bench.cuda]
+             *["--cuda"] * bench.cuda, *["--quick"] * bench.quick]
     order = [(case, code) for case in bench.cases for _ in range(bench.repeats) for code in runs]
     for case, code in order:  # a case with this checkout's code, then (with --baseline) with the others', per round
         command = [sys.executable, __file__, "--case", case, *flags] + ["--code", code] * bool(code)
@@ -248,8 +262,8 @@ def main(bench: Bench):
                      f"{(out.stderr.strip().splitlines() or [''])[-1]}")
         r = json.loads(out.stdout.strip().splitlines()[-1])
         runs[code][case].append(r)
-        it = r["iteration_s"]
-        print(f"| {case}{f' ({code})' * bool(code)} | {r['N']} | {r['collect_sps']:.0f} | {r['model_update_ms']:.0f} ({r['model_gflops']:.0f}, "
+        it, peak = r["iteration_s"], r["peak_gflops"]
+        print(f"| {case}{f' ({code})' * bool(code)} | {r['N']} | {peak:.0f} | {r['collect_sps']:.0f} | {r['model_update_ms']:.0f} ({r['model_gflops']:.0f}, "
               f"{100 * r['model_gflops'] / peak:.0f} %) | {r['imagination_ms']:.0f} | {r['credit_ms']:.0f} "
               f"({r['credit_gflops']:.0f}, {100 * r['credit_gflops'] / peak:.0f} %) | {r['ppo_ms']:.0f} | "
               f"{sum(it.values()):.0f} ({it['model']:.0f} / {it['imagination']:.0f} / {it['credit']:.0f} / "

@@ -17,8 +17,8 @@ def test_bench_train_quick_measures_every_phase_of_every_case():
             or line.startswith("| smac:")]
     assert [r[0].strip() for r in rows] == ["mamujoco:HalfCheetah/2x3:macd:1", "mamujoco:HalfCheetah/2x3:macd:8",
                                             "mamujoco:HalfCheetah/2x3:rmco:8", "smac:3m:macd:8"]
-    assert all(len(r) == 10 for r in rows)
-    assert "matmul peak fp32" in out.stdout and "100k env steps" in out.stdout
+    assert all(len(r) == 11 and float(r[2]) > 0 for r in rows)  # the matmul peak of each case's own process
+    assert "matmul peak measured in each case's" in out.stdout and "100k env steps" in out.stdout
 
 
 def test_gpu_check_dry_run_runs_every_step_on_the_cpu(tmp_path):

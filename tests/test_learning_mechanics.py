@@ -1,14 +1,19 @@
 """The mechanisms whose silent failure ruins learning, checked by hand in both scripts: the PPO ratio against the
 old policy, the entropy bonus's sign, the slow critic's EMA, the filter's reset at episode starts, the termination
 weights, the advantage normalisation and the common random numbers of the counterfactual branches."""
+import collections
+import contextlib
 import copy
 import math
 import os
 import sys
+import traceback
 
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
+from torch.utils._python_dispatch import TorchDispatchMode
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -305,6 +310,92 @@ def test_written_out_layers_compute_what_torch_layers_compute(module):
     tf = module.AgentTransformer(6, 3, 16, 2, 4, 32)
     e = module.per_agent(tf.embed, x).flatten(0, 1)
     assert torch.allclose(tf(x), tf.encoder(e).view(5, 2, 3, 16), atol=1e-5)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_latent_products_are_gathers_in_inference_mode(module):
+    """latent_linear: the product of a first layer with [h, z] or [z, a] (z one-hot, zero rows where an episode
+    starts) is the plain product, by gathers in inference mode and by the plain product where gradients are
+    recorded (z is then a straight-through sample whose gradient reaches every class)."""
+    torch.manual_seed(0)
+    S, C = 3, 4
+    z = torch.eye(C)[torch.randint(0, C, (7, 2, S))].flatten(-2)
+    z[0] = 0  # an episode start
+    w, b = torch.randn(5, 6 + S * C + 2), torch.randn(5)
+    x = torch.cat([torch.randn(7, 2, 6), z, torch.randn(7, 2, 2)], -1)  # z with columns before and after it
+    with torch.inference_mode():
+        assert torch.allclose(module.latent_linear(x, w, b, (6, S, C)), F.linear(x, w, b), atol=1e-5)
+        assert torch.allclose(module.latent_linear(x[..., 6:], w[:, 6:], b, (0, S, C)), F.linear(x[..., 6:], w[:, 6:], b),
+                              atol=1e-5)
+    soft = torch.cat([x[..., :6], torch.rand(7, 2, S * C), x[..., -2:]], -1)  # outside inference mode: any z
+    assert torch.equal(module.latent_linear(soft, w, b, (6, S, C)), F.linear(soft, w, b))
+
+
+class Products(TorchDispatchMode):
+    """The (inner, outer) sizes of every matrix product that runs inside it."""
+
+    def __init__(self):
+        super().__init__()
+        self.sizes = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten.linear.default:  # linear(x, w, b): w is (outer, inner)
+            self.sizes.append(tuple(args[1].shape[::-1]))
+        elif func in (torch.ops.aten.mm.default, torch.ops.aten.addmm.default, torch.ops.aten.matmul.default):
+            self.sizes.append(tuple(args[-1].shape) + (1,) * (args[-1].dim() == 1))  # the right factor: (inner, outer)
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_no_rollout_product_reads_the_one_hot_latent(module):
+    """In the counterfactual rollout (and the imagination and acting, which share its layers) every first layer
+    that reads z takes z's part by gathers: no matrix product there has z's S*C columns inside its inner size but
+    the one that finds z's classes (S outputs)."""
+    learner, replay, _ = setup(module)
+    wm, S = learner.wm, learner.wm.groups * learner.wm.classes
+    d = learner.imagination_batch(replay, np.random.default_rng(0))
+    with Products() as seen:
+        learner.advantages({k: v[:8] for k, v in d.items()})
+    readers = {S, S + wm.comm.embed[0].in_features - S - wm.n_agents, wm.x_dim}  # z; [z, a]; [h, z]
+    assert seen.sizes and all(inner not in readers or outer == wm.groups for inner, outer in seen.sizes)
+    assert any(inner == S and outer == wm.groups for inner, outer in seen.sizes)
+
+
+@contextlib.contextmanager
+def host_reads():
+    """Counts (by calling line) the reads of a tensor's value into Python: item, tolist, bool, float, int, cpu,
+    numpy, each a host synchronisation on a GPU. Adam's reads of its step counters, kept on the CPU, are left out."""
+    seen, saved = collections.Counter(), {}
+    for name in ("item", "tolist", "__bool__", "__float__", "__int__", "cpu", "numpy"):
+        saved[name] = getattr(torch.Tensor, name)
+
+        def read(self, *args, _name=name, **kwargs):
+            caller = traceback.extract_stack()[-2]
+            if f"torch{os.sep}optim" not in caller.filename:
+                seen[f"{_name} at {os.path.basename(caller.filename)}:{caller.lineno}"] += 1
+            return saved[_name](self, *args, **kwargs)
+        setattr(torch.Tensor, name, read)
+    try:
+        yield seen
+    finally:
+        for name, method in saved.items():
+            setattr(torch.Tensor, name, method)
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_rollouts_and_model_updates_wait_for_the_device_at_most_twice(module):
+    """No host synchronisation in an imagination epoch or in a credit phase of 8 chunks (every rollout step stays on
+    the device); two in a world-model update: the finite check of the gradient step and the logged losses, read at
+    once."""
+    learner, replay, _ = setup(module, model_epochs=1, cf_batch_size=30)
+    rng = np.random.default_rng(0)
+    with host_reads() as seen:
+        d = learner.imagination_batch(replay, rng)
+        assert learner.advantages(d)[1] > 0 and math.ceil(len(d["a"]) * 3 / 30) == 8  # 3 branches, 8 chunks
+    assert not seen
+    with host_reads() as seen:
+        learner.train_model(replay, rng)
+    assert sum(seen.values()) == 2, seen
 
 
 @pytest.mark.parametrize("module", MODULES)
