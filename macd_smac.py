@@ -359,12 +359,16 @@ def per_agent(net: nn.Sequential, x, latent: tuple[int, int, int] | None = None)
     return net[1:](latent_linear(x, first.weight[:, :-n], first.bias, latent) + first.weight[:, -n:].T)
 
 
+GATHER_ROWS = 512  # below it the plain product is faster: the gathers' table (z's weight block, transposed) is copied
+                   # anew in each call, which costs about what 256 rows' product does (HalfCheetah 2x3's sizes)
+
+
 def latent_linear(x, weight, bias, latent: tuple[int, int, int] | None):
     """F.linear(x, weight, bias) for x whose columns start .. start + S*C hold a latent z of S one-hot groups of C
-    classes (latent = (start, S, C)). In inference mode (the rollouts and acting, where every z is a sample: one 1
-    per group, or all 0 where an episode starts) z's block of the product is the sum of the S weight columns that
-    z selects: S additions a row instead of S*C multiply-adds, the same sum up to float rounding."""
-    if latent is None or not torch.is_inference_mode_enabled():
+    classes (latent = (start, S, C)). In inference mode (the rollouts, where every z is a sample: one 1 per group, or
+    all 0 where an episode starts) and for at least GATHER_ROWS rows, z's block of the product is the sum of the S
+    weight columns that z selects: S additions a row instead of S*C multiply-adds, the same sum up to float rounding."""
+    if latent is None or not torch.is_inference_mode_enabled() or x[..., 0].numel() < GATHER_ROWS:
         return F.linear(x, weight, bias)
     start, S, C = latent
     stop = start + S * C

@@ -313,10 +313,11 @@ def test_written_out_layers_compute_what_torch_layers_compute(module):
 
 
 @pytest.mark.parametrize("module", MODULES)
-def test_latent_products_are_gathers_in_inference_mode(module):
+def test_latent_products_are_gathers_in_inference_mode(module, monkeypatch):
     """latent_linear: the product of a first layer with [h, z] or [z, a] (z one-hot, zero rows where an episode
-    starts) is the plain product, by gathers in inference mode and by the plain product where gradients are
-    recorded (z is then a straight-through sample whose gradient reaches every class)."""
+    starts) is the plain product, by gathers in inference mode (here from 1 row on) and by the plain product where
+    gradients are recorded (z is then a straight-through sample whose gradient reaches every class)."""
+    monkeypatch.setattr(module, "GATHER_ROWS", 1)
     torch.manual_seed(0)
     S, C = 3, 4
     z = torch.eye(C)[torch.randint(0, C, (7, 2, S))].flatten(-2)
@@ -347,10 +348,11 @@ class Products(TorchDispatchMode):
 
 
 @pytest.mark.parametrize("module", MODULES)
-def test_no_rollout_product_reads_the_one_hot_latent(module):
-    """In the counterfactual rollout (and the imagination and acting, which share its layers) every first layer
-    that reads z takes z's part by gathers: no matrix product there has z's S*C columns inside its inner size but
-    the one that finds z's classes (S outputs)."""
+def test_no_rollout_product_reads_the_one_hot_latent(module, monkeypatch):
+    """In the counterfactual rollout (and the imagination, which shares its layers) every first layer that reads z
+    takes z's part by gathers (here from 1 row on, GATHER_ROWS in a run): no matrix product there has z's S*C
+    columns inside its inner size but the one that finds z's classes (S outputs)."""
+    monkeypatch.setattr(module, "GATHER_ROWS", 1)
     learner, replay, _ = setup(module)
     wm, S = learner.wm, learner.wm.groups * learner.wm.classes
     d = learner.imagination_batch(replay, np.random.default_rng(0))

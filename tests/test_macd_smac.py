@@ -53,7 +53,7 @@ def test_shared_math_in_both_scripts(module):
 
 
 SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_return", "imagination_weights",
-          "mlp", "per_agent", "LayerNormGRUCell", "normalize_advantages", "AgentTransformer", "Critic",
+          "mlp", "per_agent", "latent_linear", "LayerNormGRUCell", "normalize_advantages", "AgentTransformer", "Critic",
           "credit_advantage", "coalition_actions", "macd_coalitions", "shapley_coalitions", "coma_actions",
           "ppo_actor_loss", "critic_loss", "state_error", "write_state_error", "timed", "mean_logs",
           "credit_signal_noise", "credit_panel", "overlay_credit", "rng_states", "set_rng_states",
