@@ -18,11 +18,12 @@ fresh uniformly random joint action a and the branches of Eq. 9 ({d, a_-i} for e
   agents' (total variation summed over the latent groups, mean over agents): a lazy agent's should be 0.
 With --run, the world model and the replay are a Targets run's (its checkpoint, written with --save-model): what the
 model had learned when the run stopped, on the data of the run's own policy, and after more updates on that data;
-and Eq. 9 itself as the run computes it (its actor's imagined states and actions, its critic), in full and with the
-rewards alone (the bootstrap left out): the lazy agents' mean |A| over the working agents'; and how the run's own
-actions confound the agents: the mean correlation of a lazy agent's action with a working agent's (same entry, same
-step) in each fifth of the replay, oldest first (0 for independent actions; the model cannot tell apart agents
-whose actions move together).
+and Eq. 9 itself as the run computes it (its actor's imagined states and actions, its critic), in full, with the
+rewards alone (the bootstrap left out), and with each agent's own latent put back to branch 0's before V reads it
+(what remains of the bootstrap comes through the other agents' latents): the lazy agents' mean |A| over the
+working agents'; and how the run's own actions confound the agents: the mean correlation of a lazy agent's action
+with a working agent's (same entry, same step) in each fifth of the replay, oldest first (0 for independent
+actions; the model cannot tell apart agents whose actions move together).
 """
 import os
 import sys
@@ -64,6 +65,21 @@ class ZeroCritic:
 
     def value(self, h, z):
         return torch.zeros(h.shape[:-2], device=h.device)
+
+
+class OwnLatentPutBack:
+    """The critic V, with branch i+1's agent i given branch 0's latent (h_i, z_i) before it is read: Eq. 9's
+    bootstrap without what agent i's default action did to agent i's own latent, the other agents' left as they
+    are. h, z: (B, K = N + 1, N, .), branch 0 first (the branches of Eq. 9)."""
+
+    def __init__(self, critic):
+        self.critic = critic
+
+    def value(self, h, z):
+        agents = torch.arange(h.shape[-2], device=h.device)
+        h, z = h.clone(), z.clone()
+        h[:, agents + 1, agents], z[:, agents + 1, agents] = h[:, 0, agents], z[:, 0, agents]
+        return self.critic.value(h, z)
 
 
 def lazy_over_working(x, active: int) -> float:
@@ -163,10 +179,18 @@ def main(argv):
     if checkpoint and not probe.fresh:  # Eq. 9 as the run computed it, before any update here
         d = learner.imagination_batch(whole, np.random.default_rng(args.seed + 2))
         first = macd.coalition_actions(d["a"], macd.macd_coalitions(env.n_agents)[0], learner.default_action)
-        with torch.inference_mode():
-            q = macd.counterfactual_q(learner.wm, learner.actor, ZeroCritic(), d["h"], d["z"], first, args.cf_horizon,
-                                      args.gamma)
-        for name, adv in (("in full", learner.advantages(d)[0]), ("rewards alone", q[:, :1] - q[:, 1:])):
+        critic = learner.slow_critic if args.cf_critic == "slow" else learner.critic
+
+        def eq9(v):  # A_i = Q(branch 0) - Q(branch i+1) with the bootstrap v, the same random numbers for every v
+            torch.manual_seed(args.seed)
+            with torch.inference_mode():
+                q = macd.counterfactual_q(learner.wm, learner.actor, v, d["h"], d["z"], first, args.cf_horizon,
+                                          args.gamma)
+            return q[:, :1] - q[:, 1:]
+
+        for name, adv in (("in full", learner.advantages(d)[0]), ("rewards alone", eq9(ZeroCritic())),
+                          ("in full on the next line's random numbers", eq9(critic)),
+                          ("each agent's own latent put back before V", eq9(OwnLatentPutBack(critic)))):
             m = adv.abs().mean(0)
             print(f"Eq. 9 on {len(adv)} imagined states, H_c = {args.cf_horizon}, {name}: lazy / working mean |A| "
                   f"{lazy_over_working(m, env.active):.2f} ({m[env.active:].mean():.4f} / "

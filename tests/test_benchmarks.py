@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -143,6 +144,21 @@ def test_model_credit_prints_a_row_per_update_count_and_refuses_bad_input():
     assert bad.returncode != 0 and "ascending --updates" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_model_credit_puts_back_the_branch_agents_own_latent_only():
+    """OwnLatentPutBack: branch i+1's agent i reads branch 0's latent, every other entry its own branch's; a critic
+    of agent 0's h alone then gives branch 1 the value of branch 0 and branch 2 its own."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    from model_credit import OwnLatentPutBack
+
+    class Probe:
+        def value(self, h, z):
+            return h[..., 0, 0] + 10 * z[..., 1, 0]  # agent 0's h and agent 1's z
+    h = torch.arange(3.0).view(1, 3, 1, 1).expand(1, 3, 2, 1)  # branch k: every latent k
+    v = OwnLatentPutBack(Probe()).value(h, h.clone())
+    assert v.tolist() == [[0 + 10 * 0, 0 + 10 * 1, 2 + 10 * 0]]  # branch 1: agent 0 put back; branch 2: agent 1
+    assert h[0, :, :, 0].tolist() == [[0, 0], [1, 1], [2, 2]]  # its inputs untouched
+
+
 def test_model_credit_reads_a_runs_checkpoint_and_decomposes_its_credit(tmp_path):
     """--run: the model and replay of a Targets run (--save-model), then Eq. 9 in full and without the bootstrap,
     and the replay's cross-agent action correlation; a directory without a checkpoint is refused in one line."""
@@ -163,6 +179,7 @@ def test_model_credit_reads_a_runs_checkpoint_and_decomposes_its_credit(tmp_path
     assert out.returncode == 0, out.stderr[-2000:]
     assert "the replay (100 steps; trained on all but the oldest 0)" in out.stdout and "| 0 |" in out.stdout
     assert "H_c = 2, in full: lazy / working" in out.stdout and "H_c = 2, rewards alone: lazy / working" in out.stdout
+    assert "H_c = 2, each agent's own latent put back before V: lazy / working" in out.stdout
     assert len(out.stdout.split("mean correlation per fifth, oldest first): ")[1].split()) == 5
     empty = subprocess.run([sys.executable, script, "--run", str(tmp_path)], capture_output=True, text=True,
                            timeout=120)
