@@ -112,7 +112,7 @@ def plan(g: Grid) -> list[dict]:
         raise ValueError(f"variant key {unknown[0]!r} is not a flag of {g.script}.py")
     envs = {env_id: env_flags(g.script, env_id) for env_id in g.env_ids}
     name = g.name or f"{g.script}__{'_'.join(variants) or 'default'}"
-    runs = []
+    runs, code = [], checkout_code()
     for env_id, combo, seed in itertools.product(envs, itertools.product(*variants.values()), g.seeds):
         tag = "_".join(f"{k}-{v}" for k, v in zip(variants, combo)) or "default"
         folder = os.path.join(os.path.abspath(g.runs_root), name, f"{env_id.replace('/', '-')}__{tag}__{seed}")
@@ -122,8 +122,28 @@ def plan(g: Grid) -> list[dict]:
                    *envs[env_id], *flags, "--seed", str(seed), "--exp-name", tag, "--runs-dir", folder, "--save-model"]
         command.append("--cuda" if g.gpus_per_run > 0 else "--no-cuda")  # a run uses a GPU only if Ray gave it one
         runs.append({"env": env_id, "variant": tag, "seed": seed, "folder": folder, "command": command,
-                     "cwd": ROOT if g.address is None else None})
+                     "cwd": ROOT if g.address is None else None, "code": code})
     return runs
+
+
+def checkout_code() -> dict:
+    """This checkout's commit and whether its tracked files differ from it, for the scripts to record where a Ray
+    worker's copy has no .git (MACD_COMMIT, MACD_DIRTY; empty outside a checkout)."""
+    def git(*cmd):
+        out = subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True)
+        return out.stdout.strip() if out.returncode == 0 else None
+    commit, status = git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no")
+    return {} if commit is None else {"MACD_COMMIT": commit, "MACD_DIRTY": str(int(status != ""))}
+
+
+def run_code(run_dir: str) -> str:
+    """The code a run ran, from its args.json: the short commit of each launch ('+dirty': tracked files differed
+    from it), joined by '/' where a resumed run's launches differ; 'unrecorded' for runs from before the scripts
+    recorded it."""
+    with open(os.path.join(run_dir, "args.json")) as f:
+        launches = json.load(f).get("launches", [])
+    codes = [(x["commit"] or "unknown")[:7] + ("+dirty" if x["dirty"] else "") for x in launches]
+    return "/".join(dict.fromkeys(codes)) or "unrecorded"
 
 
 def run_directory(folder: str) -> str | None:
@@ -151,7 +171,7 @@ def attempt(run: dict, threads: int) -> tuple[int, str]:
     if previous and os.path.isfile(os.path.join(previous, "checkpoint.pt")):
         command = command[:2] + ["--resume", previous]
     os.makedirs(run["folder"], exist_ok=True)
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads), **run["code"])
     out = subprocess.run(command, capture_output=True, text=True, cwd=run["cwd"], env=env)
     if out.returncode == 0:
         with open(os.path.join(run["folder"], "DONE"), "w") as f:
@@ -208,18 +228,26 @@ def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
             copies[run["folder"]] = copy
     os.makedirs(out_dir, exist_ok=True)
     lines = [f"# {name}", "", f"`{metric}` at the end of each run: mean and 95% t interval over seeds.", "",
-             "| env | variant | seeds | final | 95% CI |", "| --- | --- | --- | --- | --- |"]
+             "| env | variant | seeds | final | 95% CI | code |", "| --- | --- | --- | --- | --- | --- |"]
+    codes = {folder: run_code(copy) for folder, copy in copies.items()}
     for (env_id, variant), group in itertools.groupby(runs, key=lambda r: (r["env"], r["variant"])):
-        finals = []
+        finals, group_codes = [], []
         for run in group:
             if run["folder"] in copies:
                 finals += list(plot.read_run(copies[run["folder"]], metric)[2][-1:])  # the last value, if any
+                group_codes.append(codes[run["folder"]])
         if finals:
             mean, ci = plot.mean_and_ci(np.array(finals)[:, None])
             interval = f"{ci[0]:.3g}" if len(finals) > 1 else "one seed: none"
-            lines.append(f"| {env_id} | {variant} | {len(finals)} | {mean[0]:.4g} | {interval} |")
+            lines.append(f"| {env_id} | {variant} | {len(finals)} | {mean[0]:.4g} | {interval} | "
+                         f"{', '.join(dict.fromkeys(group_codes))} |")
         else:
-            lines.append(f"| {env_id} | {variant} | 0 | | |")
+            lines.append(f"| {env_id} | {variant} | 0 | | | |")
+    mixed = sorted(set(codes.values()))
+    if len(mixed) > 1 or any("/" in c or "dirty" in c for c in mixed):
+        lines += ["", f"**Mixed code**: these runs ran {', '.join(mixed)}; compare them only where the code is "
+                      "one commit (or say why the difference cannot change the runs)."]
+        print(f"warning: the grid's runs ran different code: {', '.join(mixed)}", file=sys.stderr)
     for env_id in dict.fromkeys(r["env"] for r in runs):
         dirs = [copies[r["folder"]] for r in runs if r["env"] == env_id and r["folder"] in copies]
         if dirs:

@@ -8,6 +8,7 @@ import random
 import re
 import shlex
 import signal
+import subprocess
 import sys
 import time
 from contextlib import contextmanager
@@ -163,7 +164,10 @@ class Args:
     beta_rep: float = 0.1
     """weight of L_rep (Eq. 5)"""
     free_nats: float = 1.0
-    """free bits of both KL terms, max(free_nats, KL) (DreamerV3)"""
+    """free bits of both KL terms, max(free_nats, KL) (DreamerV3; the paper's Eq. 6 and the authors' code have none)"""
+    free_nats_scope: Literal["agent", "joint"] = "agent"
+    """where the free bits apply: to each agent's KL (N free nats in all) or once to the joint latent's (DreamerV3's
+    1 nat per step for the whole latent)"""
     unimix: float = 0.01
     """uniform mixture of the latent and actor categoricals (DreamerV3)"""
     model_lr: float = 2e-4
@@ -314,11 +318,14 @@ def categorical_kl(p_logits, q_logits):
     return (p * (torch.log_softmax(p_logits, -1) - torch.log_softmax(q_logits, -1))).sum((-2, -1))
 
 
-def kl_losses(post, prior, free_nats: float):
-    """Eq. 6 with DreamerV3's free bits: L_dyn = max(free, KL[sg(q) || p]), L_rep = max(free, KL[q || sg(p)])."""
-    dyn = categorical_kl(post.detach(), prior).clamp(min=free_nats)
-    rep = categorical_kl(post, prior.detach()).clamp(min=free_nats)
-    return dyn, rep
+def kl_losses(post, prior, free_nats: float, scope: str = "agent"):
+    """Eq. 6 with DreamerV3's free bits, L_dyn = max(free, KL[sg(q) || p]), L_rep = max(free, KL[q || sg(p)]), on
+    (..., N, groups, classes) logits. The joint latent's KL is the sum of the agents' KLs: scope 'agent' floors each
+    agent's KL before the sum, 'joint' floors the sum. Returns (...)."""
+    dyn, rep = categorical_kl(post.detach(), prior), categorical_kl(post, prior.detach())  # (..., N)
+    if scope == "joint":
+        return dyn.sum(-1).clamp(min=free_nats), rep.sum(-1).clamp(min=free_nats)
+    return dyn.clamp(min=free_nats).sum(-1), rep.clamp(min=free_nats).sum(-1)
 
 
 def lambda_return(rewards, discounts, values, lam):
@@ -558,7 +565,7 @@ class WorldModel(nn.Module):
         """Eq. 5/6: L_pred + beta_dyn L_dyn + beta_rep L_rep, averaged over (T, B)."""
         h, z, prior, post = self.observe(batch["obs"], batch["prev_act"], batch["first"])
         f = self.features(h, z)
-        kl_dyn, kl_rep = kl_losses(post, prior, args.free_nats)  # (T, B, N)
+        kl_dyn, kl_rep = kl_losses(post, prior, args.free_nats, args.free_nats_scope)  # (T, B)
         if self.world_model == "cide":  # -ln p(s_t | x_t): unit Gaussian in symlog space
             pred = {"pred_state": 0.5 * (self.state_head(f) - symlog(batch["state"])).pow(2).sum(-1).mean()}
         else:  # -sum_i ln p(o_{i,t} | x_{i,t}), the same Gaussian, padded entries left out
@@ -570,9 +577,8 @@ class WorldModel(nn.Module):
             "pred_avail": F.binary_cross_entropy_with_logits(
                 per_agent(self.avail_head, torch.cat([h, z], -1), self.latent), batch["avail"],
                 reduction="none").sum((-2, -1)).mean(),
-            # the joint latent is a product over agents, so its KL is the sum of the agents' KLs
-            "dyn": kl_dyn.sum(-1).mean(),
-            "rep": kl_rep.sum(-1).mean(),
+            "dyn": kl_dyn.mean(),
+            "rep": kl_rep.mean(),
         }
         scales = {"pred_state": 1.0, "pred_obs": 1.0, "pred_reward": 1.0, "pred_cont": 1.0, "pred_avail": 1.0,
                   "dyn": args.beta_dyn, "rep": args.beta_rep}
@@ -1347,10 +1353,32 @@ def saved_args(run_dir: str) -> Args:
     """The settings of the run in run_dir (its args.json), as the defaults of a resumed run."""
     try:
         with open(os.path.join(run_dir, "args.json")) as f:
-            return Args(**{k: v for k, v in json.load(f).items() if k != "device"})
+            return Args(**{k: v for k, v in json.load(f).items() if k not in ("device", "launches")})
     except (OSError, ValueError, TypeError) as e:
         raise ValueError(f"--resume {run_dir}: no readable args.json of this script there "
                          f"({type(e).__name__})") from None
+
+
+def code_version() -> dict:
+    """What this launch runs: the git commit of the script's checkout and whether its tracked files differ from it
+    (outside a checkout, e.g. a Ray worker's copy, what benchmark.py passes in MACD_COMMIT and MACD_DIRTY; None if
+    neither), and torch's thread count (a run retraces itself only at the same count)."""
+    def git(*cmd):
+        try:
+            out = subprocess.run(["git", *cmd], cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True,
+                                 text=True, timeout=30)
+            return out.stdout.strip() if out.returncode == 0 else None
+        except (OSError, subprocess.SubprocessError):
+            return None
+    commit = git("rev-parse", "HEAD")
+    if commit is None:
+        commit, dirty = os.environ.get("MACD_COMMIT"), os.environ.get("MACD_DIRTY")
+        dirty = None if dirty is None else dirty == "1"
+    else:
+        status = git("status", "--porcelain", "--untracked-files=no")
+        dirty = None if status is None else status != ""
+    return {"commit": commit, "dirty": dirty, "threads": torch.get_num_threads(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
 def write_json(path: str, obj):
@@ -1428,7 +1456,12 @@ if __name__ == "__main__":
         sys.exit(0)
 
     print(f"device: {device}")
-    write_json(os.path.join(run_dir, "args.json"), asdict(args) | {"device": str(device)})  # the device in use
+    launches = []  # the code of every launch: a resumed run keeps its earlier launches
+    if args.resume:
+        with open(os.path.join(run_dir, "args.json")) as f:
+            launches = json.load(f).get("launches", [])
+    write_json(os.path.join(run_dir, "args.json"),
+               asdict(args) | {"device": str(device), "launches": launches + [code_version()]})
     if args.track:
         import wandb
 

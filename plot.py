@@ -14,9 +14,14 @@ scores above a run of Y (ties count half), with its bootstrap interval. With --m
 the curves are each run's state_error.csv (Fig. 5b: global-state error against the imagination horizon). With
 --eval-only, the per-run score is its final checkpoint's evaluation instead (eval_only.jsonl). With --per-agent, the
 metric is a prefix and each agent i gets a panel of <metric><i> (credit/snr_agent -> credit/snr_agent0, ...); on the
-known-answer tasks the lazy agents' panels are marked.
+known-answer tasks the lazy agents' panels are marked. Each run is drawn as a thin line beside its group's mean;
+--group-by method names the groups as the paper does (MACD, MACD-RMCO, MACD-DIDE, ...). --published draws published
+points (results/published_points.csv) beside the curves; --marl-eval writes the runs in marl-eval's JSON instead.
 
     python plot.py runs/Targets_4x2+2__* --metric credit/snr_agent --per-agent --group-by credit
+    python plot.py results/paper_round2/fig4_credit_chc/runs/* --metric eval/episodic_return --group-by method \
+        --published results/published_points.csv
+    python plot.py results/paper_round2/*/runs/* --marl-eval results/paper_round2/marl_eval.json
 """
 import itertools
 import json
@@ -67,6 +72,33 @@ class Plot:
     """resamples of the stratified bootstrap behind the robust statistics (rliable's default: 50000)"""
     per_agent: bool = False
     """--metric is a prefix: one panel per agent i of <metric><i>, e.g. credit/snr_agent, credit/abs_adv_agent"""
+    published: str | None = None
+    """a CSV of published points (env_id, metric, steps, value, source, setting), e.g. results/published_points.csv:
+    those of the runs' task and --metric are drawn as marked points beside the curves and printed with their setting"""
+    marl_eval: str | None = None
+    """write the runs to this file in marl-eval's JSON format instead of drawing them (export_marl_eval)"""
+
+
+CREDIT_NAMES = {"macd": "MACD", "rmco": "MACD-RMCO", "coma": "MACD-COMA", "shapley": "MACD-Shapley"}
+
+
+def method_name(args: dict) -> str:
+    """The paper's name of a run's method (Sec. 4.2): MACD, MACD-RMCO, MACD-COMA, MACD-Shapley, and -DIDE after it
+    for the local-observation world model (MACD-DIDE)."""
+    return CREDIT_NAMES[args["credit"]] + ("-DIDE" if args["world_model"] == "dide" else "")
+
+
+def run_label(args: dict, group_by: list[str]) -> str:
+    """A run's group: the values of the --group-by flags ('method': the paper's name of the method)."""
+    keys = [flag.replace("-", "_") for flag in group_by or ["exp-name"]]
+    return ", ".join(method_name(args) if key == "method" else f"{key}={args[key]}" for key in keys)
+
+
+def task_id(args: dict) -> str:
+    """The run's task as benchmark.py names it: scenario/agent_conf (MaMuJoCo), the map (SMAX), backend/map else."""
+    if "scenario" in args:
+        return f"{args['scenario']}/{args['agent_conf']}"
+    return args["map_name"] if args["backend"] == "smax" else f"{args['backend']}/{args['map_name']}"
 
 
 def read_run(run_dir: str, metric: str):
@@ -148,11 +180,10 @@ def load_groups(p: Plot, metric: str):
             raise ValueError(f"{run_dir} is not a readable run directory ({type(e).__name__})") from None
         if len(steps) == 0:
             raise ValueError(f"{run_dir}/metrics.jsonl has no {metric!r}")
-        keys = [flag.replace("-", "_") for flag in p.group_by or ["exp-name"]]
-        for key in keys:
-            if key not in args:
+        for key in [flag.replace("-", "_") for flag in p.group_by]:
+            if key not in args and key != "method":
                 raise ValueError(f"--group-by {key.replace('_', '-')!r} is not a flag of {run_dir}")
-        label = ", ".join(f"{key}={args[key]}" for key in keys)
+        label = run_label(args, p.group_by)
         groups.setdefault(label, []).append((steps, values))
         first = first or args
         if p.eval_only:
@@ -199,8 +230,10 @@ def draw(ax, p: Plot, metric: str, groups: dict, evaluated: dict, xlabel: str):
         grid = np.linspace(lo, hi, p.points) if hi > lo else np.array([hi])
         curves = np.stack([np.interp(grid, s, v) for s, v in runs])
         mean, ci = mean_and_ci(curves)
-        ax.plot(grid, mean, label=f"{label} ({len(runs)})")
-        ax.fill_between(grid, mean - ci, mean + ci, alpha=0.25)
+        (line,) = ax.plot(grid, mean, label=f"{label} ({len(runs)})")
+        ax.fill_between(grid, mean - ci, mean + ci, alpha=0.2)
+        for curve in curves:  # each run beside the mean: with 3-5 seeds the band alone spans most of the axis
+            ax.plot(grid, curve, color=line.get_color(), lw=0.6, alpha=0.4)
         where, finals[label] = f"at {xlabel} {int(grid[-1])}", curves[:, -1]
         if p.window:
             where = f"mean over {xlabel} {int(hi - p.window)}-{int(hi)}"
@@ -220,13 +253,97 @@ def draw(ax, p: Plot, metric: str, groups: dict, evaluated: dict, xlabel: str):
     return finals
 
 
+def published_points(path: str, task: str, metric: str) -> list[dict]:
+    """The rows of a published-points CSV for this task (the map alone for SMAX/SMAC runs: Table 1 of the paper is
+    StarCraft II's) and metric."""
+    import csv
+
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        raise ValueError(f"--published {path}: {e.strerror}") from None
+    need = {"env_id", "metric", "steps", "value", "source", "setting"}
+    if rows and not need <= rows[0].keys():
+        raise ValueError(f"--published {path}: needs the columns {', '.join(sorted(need))}")
+    return [r | {"steps": float(r["steps"]), "value": float(r["value"])} for r in rows
+            if r["env_id"] in (task, task.split("/")[-1]) and r["metric"] == metric]
+
+
+def draw_published(ax, points: list[dict], last_step: float):
+    """The published points as black marks, one marker per source, named in the legend; those beyond 2.1 times the
+    runs' last step are printed only (they would squeeze the curves)."""
+    markers = dict(zip(dict.fromkeys(r["source"] for r in points), "os^vDP*X"))
+    for r in points:
+        off = r["steps"] > 2.1 * last_step
+        print(f"published: {r['source']} {r['value']:.4g} at {int(r['steps'])} ({r['setting']})"
+              + (" (off the axis)" if off else ""))
+    for source, marker in markers.items():
+        shown = [r for r in points if r["source"] == source and r["steps"] <= 2.1 * last_step]
+        if shown:
+            ax.plot([r["steps"] for r in shown], [r["value"] for r in shown], marker, color="black", ms=6, mfc="none",
+                    label=f"{source}, published")
+
+
+MARL_EVAL = {"return": "episodic_return", "win_rate": "win_rate", "normalized_return": "normalized_return",
+             "greedy_return": "greedy_episodic_return", "greedy_win_rate": "greedy_win_rate"}  # name -> eval/<key>
+
+
+def export_marl_eval(p: Plot) -> dict:
+    """The runs in marl-eval's raw-data layout: {environment: {task: {algorithm: {run: {step_k: {step_count, metric:
+    [value]}, absolute_metrics: {metric: [value]}}}}}}. The algorithm is the --group-by label (default: the paper's
+    name of the method), the run 'seed_<seed>', a step each evaluation. A metric's list holds one value, the mean over
+    that evaluation's episodes (the runs keep no per-episode values; marl-eval takes one value per step). The absolute
+    metrics are those of the final checkpoint's evaluation (eval_only.jsonl) where the run has one, else of its last
+    evaluation: not marl-eval's 10x re-evaluation of the best policy."""
+    data = {}
+    for run_dir in p.runs:
+        try:
+            with open(os.path.join(run_dir, "args.json")) as f:
+                args = json.load(f)
+            with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+                rows = [json.loads(line) for line in f if line.strip()]
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{run_dir} is not a readable run directory ({type(e).__name__})") from None
+        evals = {}  # step -> the evaluation's metrics; a resumed run's later rows replace the earlier ones
+        for row in rows:
+            if "eval/episodic_return" in row:
+                evals[row["global_step"]] = {name: [row[f"eval/{key}"]] for name, key in MARL_EVAL.items()
+                                             if f"eval/{key}" in row}
+        if not evals:
+            raise ValueError(f"{run_dir}/metrics.jsonl has no evaluation")
+        run = {f"step_{k}": {"step_count": step} | evals[step] for k, step in enumerate(sorted(evals))}
+        final = evals[max(evals)]
+        if os.path.exists(os.path.join(run_dir, "eval_only.jsonl")):
+            with open(os.path.join(run_dir, "eval_only.jsonl")) as f:
+                last = json.loads(f.read().strip().splitlines()[-1])
+            final = {name: [last[f"eval/{key}"]] for name, key in MARL_EVAL.items() if f"eval/{key}" in last}
+        run["absolute_metrics"] = final
+        env = ("MaMuJoCo" if args["scenario"] != "Targets" else "Targets") if "scenario" in args else \
+            {"smax": "SMAX", "sc2": "SMAC", "targets": "Targets"}[args["backend"]]
+        algorithms = data.setdefault(env, {}).setdefault(task_id(args).replace("/", "_"), {})
+        runs = algorithms.setdefault(run_label(args, p.group_by or ["method"]), {})
+        if f"seed_{args['seed']}" in runs:
+            raise ValueError(f"{run_dir}: a second run of seed {args['seed']} in its group (--group-by tells them "
+                             "apart)")
+        runs[f"seed_{args['seed']}"] = run
+    return data
+
+
 def main(p: Plot) -> None:
     if p.eval_only and (p.window or p.metric in STATE_ERROR):
         raise ValueError("--eval-only scores a run by one evaluation: it takes neither --window nor a state error")
     if p.per_agent and p.metric in STATE_ERROR:
         raise ValueError("--per-agent draws per-agent metrics; the state error is the system's")
+    if p.marl_eval:
+        data = export_marl_eval(p)
+        with open(p.marl_eval, "w") as f:
+            json.dump(data, f, indent=1)
+        print(f"wrote {p.marl_eval}: {sum(len(r) for e in data.values() for t in e.values() for r in t.values())} runs")
+        return
     metrics = agent_metrics(p) if p.per_agent else [p.metric]
     loaded = [load_groups(p, metric) for metric in metrics]
+    points = published_points(p.published, task_id(loaded[0][2]), p.metric) if p.published else []
 
     import matplotlib
 
@@ -248,6 +365,7 @@ def main(p: Plot) -> None:
             print(line)
         title = (f"agent {i}" + (" (lazy: no effect)" if i in lazy else "")) if p.per_agent else p.title or metric
         ax.set(xlabel=xlabel, ylabel=ylabel if i % cols == 0 else None, title=title)
+    draw_published(axes[0][0], points, max(s[-1] for g in loaded[0][0].values() for s, _ in g))
     axes[0][0].legend()
     if p.per_agent and lazy:  # the known answer: a lazy agent's credit is 0; docs/known_answer.md states this ratio
         for label in per_agent[0]:

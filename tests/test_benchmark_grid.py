@@ -28,6 +28,8 @@ def test_grid_on_local_ray_table_retries_and_skips(tmp_path):
         assert out.returncode == 0, out.stderr[-3000:]
         table = open(os.path.join(results, "table.md")).read()
         assert "| HalfCheetah/2x3 | credit-macd | 2 |" in table and "| HalfCheetah/2x3 | credit-rmco | 2 |" in table
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout[:7]
+        assert table.count(f"| {head}") == 2  # the code column: the commit the runs recorded
         assert os.path.isfile(os.path.join(results, "HalfCheetah-2x3.png"))
         copied = sorted(os.listdir(os.path.join(results, "runs")))  # the finished runs' metrics, no checkpoints
         assert len(copied) == 4 and all(sorted(os.listdir(os.path.join(results, "runs", c))) == [
@@ -72,3 +74,35 @@ def test_bad_grid_is_refused_before_ray_starts(tmp_path, flags, message):
     out = grid(tmp_path, *flags)
     assert out.returncode == 1 and message in out.stderr and "Traceback" not in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1 and not (tmp_path / "runs").exists()
+
+
+def test_report_names_each_groups_code_and_marks_a_grid_that_mixes_commits(tmp_path, capsys):
+    """The table's code column comes from the runs' args.json (every launch's commit, '+dirty', 'unrecorded' before
+    the scripts recorded it), and a grid whose runs ran different code says so."""
+    sys.path.insert(0, ROOT)
+    import benchmark
+
+    def launch(commit, dirty=False):
+        return {"commit": commit, "dirty": dirty, "threads": 1, "started": "2026-12-18T00:00:00Z"}
+    g = benchmark.Grid(script="macd_mamujoco", results_dir=str(tmp_path / "results"), runs_root=str(tmp_path / "runs"))
+    launches = {1: [launch("a" * 40)], 2: [launch("a" * 40), launch("b" * 40, True)], 3: None}
+    runs = []
+    for seed, recorded in launches.items():
+        folder = tmp_path / "runs" / "g" / f"HalfCheetah-2x3__default__{seed}"
+        run_dir = folder / "run"
+        run_dir.mkdir(parents=True)
+        (run_dir / "args.json").write_text(json.dumps({"seed": seed} | ({"launches": recorded} if recorded else {})))
+        (run_dir / "metrics.jsonl").write_text(json.dumps({"global_step": 10, "eval/episodic_return": seed}) + "\n")
+        (folder / "DONE").write_text("done\n")
+        runs.append({"env": "HalfCheetah/2x3", "variant": "default", "seed": seed, "folder": str(folder)})
+    assert benchmark.run_code(str(runs[0]["folder"]) + "/run") == "aaaaaaa"
+    assert benchmark.run_code(str(runs[1]["folder"]) + "/run") == "aaaaaaa/bbbbbbb+dirty"
+    benchmark.report(g, "g", runs, [])
+    table = (tmp_path / "results" / "g" / "table.md").read_text()
+    assert "| HalfCheetah/2x3 | default | 3 | 2 |" in table
+    assert "| aaaaaaa, aaaaaaa/bbbbbbb+dirty, unrecorded |" in table and "**Mixed code**" in table
+    assert "ran different code" in capsys.readouterr().err
+    for seed in (2, 3):  # one commit: no mark
+        shutil.rmtree(tmp_path / "results" / "g" / "runs" / f"HalfCheetah-2x3__default__{seed}")
+    benchmark.report(g, "g", runs[:1], [])
+    assert "Mixed code" not in (tmp_path / "results" / "g" / "table.md").read_text()

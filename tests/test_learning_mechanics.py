@@ -546,6 +546,8 @@ def test_world_model_loss_has_every_term_of_eq5_with_its_weight(module):
     floored = module.Args(**(TINY | dict(free_nats=1e3)))  # every KL under the free bits: the floor, no gradient
     _, losses = wm.loss(batch, floored)
     assert losses["dyn"].item() == losses["rep"].item() == 1e3 * 2  # two agents
+    _, losses = wm.loss(batch, module.Args(**(TINY | dict(free_nats=1e3, free_nats_scope="joint"))))
+    assert losses["dyn"].item() == losses["rep"].item() == 1e3  # once for the joint latent
 
 
 def test_continuous_actor_std_stays_within_its_bounds():

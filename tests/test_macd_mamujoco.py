@@ -17,6 +17,7 @@ import torch.nn as nn
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
+import macd_mamujoco  # noqa: E402
 from envs.mamujoco import MaMuJoCo  # noqa: E402
 from macd_mamujoco import (  # noqa: E402
     CREDIT_PANEL, Args, Learner, Replay, TwoHot, categorical_kl, coalition_actions, coma_actions, coma_alternatives,
@@ -78,6 +79,12 @@ def test_kl_and_free_bits_with_stop_gradients():
     assert prior.grad is None and post.grad.abs().sum() > 0  # L_rep trains the posterior only
     dyn, rep = kl_losses(p, q, free_nats=1.0)  # KL = 0.51 nats < 1 free nat
     assert dyn.item() == 1.0 and rep.item() == 1.0
+    # two agents (..., N, groups, classes), KLs 0.51 and 0: floored per agent 1 + 1, on the joint latent max(1, 0.51)
+    post, prior = torch.stack([p, p], -3), torch.stack([q, p], -3)
+    assert kl_losses(post, prior, free_nats=1.0)[0].item() == pytest.approx(2.0)
+    assert kl_losses(post, prior, free_nats=1.0, scope="joint")[0].item() == pytest.approx(1.0)
+    assert kl_losses(post, prior, free_nats=0.3, scope="joint")[1].item() == pytest.approx(by_hand)
+    assert kl_losses(post, prior, free_nats=0.3)[1].item() == pytest.approx(by_hand + 0.3)
 
 
 def test_lambda_return_by_hand():
@@ -525,6 +532,34 @@ def test_sigterm_mid_iteration_stops_at_once_and_resume_reproduces_the_run(tmp_p
     assert out.returncode == 0, out.stderr[-2000:]
     assert metrics(c) == metrics(a)
     assert len((c / "command.txt").read_text().splitlines()) == 2
+    assert_launches_recorded(c, 2)
+
+
+def assert_launches_recorded(run_dir, launches: int, threads: int | None = None):
+    """args.json holds every launch's code: this checkout's commit, whether its tracked files differ, the threads."""
+    def git(*cmd):
+        return subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+    recorded = json.loads((run_dir / "args.json").read_text())["launches"]
+    assert len(recorded) == launches
+    dirty = git("status", "--porcelain", "--untracked-files=no") != ""
+    for x in recorded:
+        assert (x["commit"], x["dirty"]) == (git("rev-parse", "HEAD"), dirty) and x["threads"] >= 1
+        assert threads is None or x["threads"] == threads
+
+
+def test_code_version_outside_a_checkout_reads_what_benchmark_passes(monkeypatch):
+    """No git (a Ray worker's copy of the checkout): the commit and dirty flag benchmark.py passed, else None."""
+    def no_git(*a, **k):
+        raise OSError("no git")
+    monkeypatch.setattr(macd_mamujoco.subprocess, "run", no_git)
+    monkeypatch.delenv("MACD_COMMIT", raising=False)
+    monkeypatch.delenv("MACD_DIRTY", raising=False)
+    assert {k: v for k, v in macd_mamujoco.code_version().items() if k in ("commit", "dirty")} == \
+        {"commit": None, "dirty": None}
+    monkeypatch.setenv("MACD_COMMIT", "f" * 40)
+    monkeypatch.setenv("MACD_DIRTY", "1")
+    version = macd_mamujoco.code_version()
+    assert (version["commit"], version["dirty"], version["threads"]) == ("f" * 40, True, torch.get_num_threads())
 
 
 def test_sigterm_during_the_end_of_run_evaluation_then_resume_redoes_it(tmp_path):
@@ -832,3 +867,74 @@ def test_credit_panel_draws_the_numbers_it_is_given():
         blue = (panel[y] == (0, 0, 255)).all(-1).sum()
         red = (panel[y] == (255, 0, 0)).all(-1).sum()
         assert (blue, red) == ((round(a * half) + 1, 0) if a >= 0 else (0, round(-a * half) + 1)), i
+
+
+def test_plot_exports_runs_in_marl_evals_layout(tmp_path):
+    """--marl-eval: the committed second-round runs read back as environment / task / algorithm (the paper's names)
+    / seed_<s> / step_k, each step the evaluation's step and mean as a one-value list, absolute metrics from the final
+    checkpoint's evaluation where the run has one, else from its last evaluation."""
+    runs = sorted(glob.glob(os.path.join(ROOT, "results", "paper_round2", "fig4_credit_chc", "runs", "*")))
+    runs += sorted(glob.glob(os.path.join(ROOT, "results", "paper_round2", "table1_2s3z_csmax", "runs", "*")))
+    shutil.copytree(runs[0], tmp_path / "macd1")  # HalfCheetah MACD seed 1, with an evaluation of its checkpoint
+    (tmp_path / "macd1" / "eval_only.jsonl").write_text(json.dumps({"eval/episodic_return": 1.0}) + "\n" +
+                                                        json.dumps({"eval/episodic_return": 7.5}) + "\n")
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), str(tmp_path / "macd1"), *runs[1:],
+                          "--marl-eval", str(tmp_path / "e.json")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    data = json.loads((tmp_path / "e.json").read_text())
+    assert {e: {t: {a: sorted(r) for a, r in v.items()} for t, v in x.items()} for e, x in data.items()} == {
+        "MaMuJoCo": {"HalfCheetah_2x3": {m: ["seed_1", "seed_2", "seed_3"] for m in ("MACD", "MACD-RMCO")}},
+        "SMAX": {"2s3z": {m: ["seed_1", "seed_2", "seed_3"] for m in ("MACD", "MACD-RMCO")}}}
+    for run_dir, (env, task, algorithm, seed) in ((runs[0], ("MaMuJoCo", "HalfCheetah_2x3", "MACD", 1)),
+                                                  (runs[-1], ("SMAX", "2s3z", "MACD-RMCO", 3))):
+        rows = [r for r in map(json.loads, open(os.path.join(run_dir, "metrics.jsonl"))) if "eval/episodic_return" in r]
+        run = data[env][task][algorithm][f"seed_{seed}"]
+        steps = [run[f"step_{k}"] for k in range(len(rows))]
+        assert len(run) == len(rows) + 1 and [s["step_count"] for s in steps] == [r["global_step"] for r in rows]
+        assert [s["return"] for s in steps] == [[r["eval/episodic_return"]] for r in rows]
+        if env == "SMAX":  # the sampled win rate (Table 1's measure) and the greedy one beside it
+            assert [s["win_rate"] for s in steps] == [[r["eval/win_rate"]] for r in rows]
+            assert run["absolute_metrics"]["greedy_win_rate"] == [rows[-1]["eval/greedy_win_rate"]]
+        else:
+            assert run["absolute_metrics"] == {"return": [7.5]}  # the last row of eval_only.jsonl
+    out = subprocess.run([sys.executable, os.path.join(ROOT, "plot.py"), runs[0], str(tmp_path / "macd1"),
+                          "--marl-eval", str(tmp_path / "e.json")], capture_output=True, text=True)
+    assert out.returncode == 1 and "a second run of seed 1 in its group" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_plot_names_methods_draws_each_run_and_the_published_points(tmp_path):
+    """--group-by method: the paper's names; each run a thin line beside its group's mean; --published: the points
+    of the runs' task and metric as marks (one per source, in the legend), those far beyond the runs printed only."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import plot
+
+    dirs = []
+    for credit, model in (("macd", "cide"), ("rmco", "cide"), ("macd", "dide")):
+        for seed in (1, 2):
+            run_dir = tmp_path / f"{credit}{model}{seed}"
+            run_dir.mkdir()
+            (run_dir / "args.json").write_text(json.dumps({"seed": seed, "credit": credit, "world_model": model,
+                                                           "scenario": "HalfCheetah", "agent_conf": "2x3"}))
+            (run_dir / "metrics.jsonl").write_text("".join(json.dumps({"global_step": s, "m": seed * s}) + "\n"
+                                                           for s in (0, 100)))
+            dirs.append(str(run_dir))
+    (tmp_path / "p.csv").write_text("env_id,metric,steps,value,source,setting\n"
+                                    "HalfCheetah/2x3,m,100,50,MARIE,v2\nHalfCheetah/2x3,m,200,90,MARIE,v2\n"
+                                    "HalfCheetah/2x3,m,1000,400,MARIE,v2\nHalfCheetah/2x3,other,100,1,MAMBA,v2\n"
+                                    "Ant/2x4,m,100,3,MAMBA,v2\n")
+    p = plot.Plot(runs=dirs, metric="m", group_by=["method"], published=str(tmp_path / "p.csv"))
+    groups, _, first = plot.load_groups(p, "m")
+    assert sorted(groups) == ["MACD", "MACD-DIDE", "MACD-RMCO"]
+    points = plot.published_points(p.published, plot.task_id(first), "m")
+    assert [(r["steps"], r["value"]) for r in points] == [(100, 50), (200, 90), (1000, 400)]
+    fig, ax = plt.subplots()
+    plot.draw(ax, p, "m", groups, {}, "env steps")
+    assert len(ax.lines) == 3 * (1 + 2)  # each group's mean and its two runs
+    assert sorted(line.get_ydata()[-1] for line in ax.lines[1:3]) == [100, 200]  # MACD's seeds 1 and 2 at step 100
+    plot.draw_published(ax, points, last_step=100)
+    (marks,) = ax.lines[9:]
+    assert marks.get_label() == "MARIE, published" and list(marks.get_xdata()) == [100, 200]
+    plt.close(fig)

@@ -24,6 +24,7 @@ from macd_smac import (  # noqa: E402
     Args, Learner, coalition_actions, coma_actions, coma_alternatives, counterfactual_q, credit_advantage, imagine,
     macd_coalitions, policy_step, shapley_coalitions,
 )
+from test_macd_mamujoco import assert_launches_recorded  # noqa: E402
 from test_progress import sigterm_when_shown  # noqa: E402
 
 TINY = dict(hidden_dim=32, deter_dim=32, stoch_groups=4, stoch_classes=4, heads=2, ff_dim=64, twohot_bins=41)
@@ -57,7 +58,7 @@ SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_r
           "credit_advantage", "coalition_actions", "macd_coalitions", "shapley_coalitions", "coma_actions",
           "ppo_actor_loss", "critic_loss", "state_error", "write_state_error", "timed", "mean_logs",
           "credit_signal_noise", "credit_panel", "overlay_credit", "rng_states", "set_rng_states",
-          "save_checkpoint", "load_checkpoint", "saved_args", "write_json", "Learner.state_dict",
+          "save_checkpoint", "load_checkpoint", "saved_args", "code_version", "write_json", "Learner.state_dict",
           "Learner.load_state_dict", "Learner.step", "Learner.rollout_precision", "Learner.train_model",
           "Learner.credit_noise", "Learner.advantages_apart", "Learner.train_policy"]
 
@@ -462,6 +463,7 @@ def test_sigterm_mid_iteration_then_resume_reproduces_the_run_then_eval_video(tm
     out = subprocess.run(script, capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
     assert metrics(b) == metrics(a)
+    assert_launches_recorded(b, 2)
     out = subprocess.run(script + ["--eval-only", "--eval-episodes", "1", "--capture-video"], capture_output=True,
                          text=True, cwd=ROOT, timeout=900)
     assert out.returncode == 0, out.stderr[-2000:]
