@@ -222,11 +222,13 @@ class Args:
     """classes of each categorical latent"""
     mlp_layers: int = 2
     """hidden layers of every MLP head"""
-    model_agent_id: Literal["comm", "recurrent"] = "comm"
+    model_agent_id: Literal["comm", "recurrent", "action"] = "comm"
     """where the world model is told which agent a token is: comm: as a first-layer bias of its per-agent networks
     (observation encoder, communication block, predictors' trunk); recurrent: also as an input of the GRU, the prior
     and the posterior, so that the recurrence itself can tell agents apart, e.g. learn that one agent's action moves
-    nothing (paper silent)"""
+    nothing; action: also by a matrix of each agent's own (initialised to the identity) that maps its action before
+    the communication block, whose weights the agents share, so that one agent's action can be scaled to nothing
+    (paper silent)"""
     gru: Literal["plain", "layernorm"] = "plain"
     """recurrent cell f of MA-RSSM: torch's GRUCell, or DreamerV3's GRU (one linear layer for all gates, then
     LayerNorm; the paper puts layer normalisation between layers)"""
@@ -454,6 +456,9 @@ class WorldModel(nn.Module):
                                      (0, S, C))
         self.recurrent_id = args.model_agent_id == "recurrent"
         ids = n_agents if self.recurrent_id else 0  # one-hot id inputs of the GRU, prior and posterior
+        # --model-agent-id action: agent i's action enters the communication block as M_i a_i
+        self.action_maps = nn.Parameter(torch.eye(act_dim).repeat(n_agents, 1, 1)) \
+            if args.model_agent_id == "action" else None
         self.gru = (nn.GRUCell if args.gru == "plain" else LayerNormGRUCell)(H + ids, args.deter_dim)
         self.prior_net = mlp(args.deter_dim + ids, S * C, H, 1)
         self.post_net = mlp(args.deter_dim + H + ids, S * C, H, 1)
@@ -497,6 +502,8 @@ class WorldModel(nn.Module):
 
     def recurrent(self, h, z, a):
         """Communication block e_t = g(z_{t-1}, a_{t-1}) over agents, recurrent model h_{i,t} = f(h_{i,t-1}, e_{i,t})"""
+        if self.action_maps is not None:  # M_i a_i: (..., N, A) x (N, A, A)
+            a = (self.action_maps @ a.unsqueeze(-1)).squeeze(-1)
         e = self.comm(torch.cat([z, a], -1))
         if self.recurrent_id:  # --model-agent-id recurrent: [e_{i,t}, one-hot id of agent i]
             e = torch.cat([e, torch.eye(self.n_agents, device=e.device).expand(*e.shape[:-1], -1)], -1)

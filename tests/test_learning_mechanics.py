@@ -670,6 +670,34 @@ def test_model_agent_id_recurrent_gives_the_recurrence_the_agent_id(module):
 
 
 @pytest.mark.parametrize("module", MODULES)
+def test_model_agent_id_action_maps_each_agents_action_by_its_own_trained_matrix(module):
+    """--model-agent-id action: M_i a_i enters the communication block; at the identity it is the plain model, with
+    M_1 = 0 agent 1's action moves nothing while agent 0's still does, and the model's loss trains each M_i."""
+    learner, replay, rng = setup(module, model_agent_id="action")
+    wm = learner.wm
+    assert setup(module)[0].wm.action_maps is None
+    A = wm.action_maps.shape[-1]
+    assert wm.action_maps.shape == (2, A, A) and torch.equal(wm.action_maps.detach(), torch.eye(A).repeat(2, 1, 1))
+    h, z = torch.randn(5, 2, wm.deter_dim), F.one_hot(torch.randint(0, wm.classes, (5, 2, wm.groups)),
+                                                         wm.classes).flatten(-2).float()
+    a, b = torch.rand(5, 2, A), torch.rand(5, 2, A)
+    with torch.no_grad():
+        mapped = wm.recurrent(h, z, a)
+        maps, wm.action_maps = wm.action_maps, None
+        assert torch.allclose(mapped, wm.recurrent(h, z, a), atol=1e-6)  # identity: the plain model
+        wm.action_maps = maps
+        wm.action_maps[1] = 0.0
+        moved = torch.stack([b[:, 0], a[:, 1]], 1), torch.stack([a[:, 0], b[:, 1]], 1)  # agent 0's, agent 1's moved
+        assert not torch.allclose(wm.recurrent(h, z, moved[0]), wm.recurrent(h, z, a), atol=1e-4)
+        assert torch.allclose(wm.recurrent(h, z, moved[1]), wm.recurrent(h, z, a), atol=1e-6)
+        wm.action_maps.copy_(torch.eye(A).repeat(2, 1, 1))
+    wm.zero_grad()
+    wm.loss(replay.sample(rng, 4, 6, "cpu"), learner.args)[0].backward()
+    assert (wm.action_maps.grad.flatten(1).abs().sum(1) > 0).all()
+    assert any(wm.action_maps is p for p in learner.wm_opt.param_groups[0]["params"])
+
+
+@pytest.mark.parametrize("module", MODULES)
 def test_actor_warmup_trains_the_critic_alone_for_its_phases(module):
     learner, replay, rng = setup(module, actor_warmup=1, actor_lr=1e-2)
     actor, critic = [copy.deepcopy(m.state_dict()) for m in (learner.actor, learner.critic)]
