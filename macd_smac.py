@@ -216,6 +216,9 @@ class Args:
     nothing; action: also by a matrix of each agent's own (initialised to the identity) that maps its action before
     the communication block, whose weights the agents share, so that one agent's action can be scaled to nothing
     (paper silent)"""
+    action_map_l1: float = 0.0
+    """with --model-agent-id action: lambda of lambda sum_i |M_i|_1 added to the world model's loss, a sparsity prior
+    that scales the actions the data give no reason to keep towards nothing (paper silent)"""
     gru: Literal["plain", "layernorm"] = "plain"
     """recurrent cell f of MA-RSSM: torch's GRUCell, or DreamerV3's GRU (one linear layer for all gates, then
     LayerNorm; the paper puts layer normalisation between layers)"""
@@ -253,7 +256,7 @@ def check_args(args: Args) -> None:
                 "video_credit_draws"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
-                    "checkpoint_interval", "adv_eps", "credit_noise_states", "actor_warmup"]
+                    "checkpoint_interval", "adv_eps", "credit_noise_states", "actor_warmup", "action_map_l1"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -266,6 +269,8 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--seq-len {args.seq_len} exceeds --buffer-size {args.buffer_size}")
     if not 0.0 <= args.gae_lambda <= 1.0 or not 0.0 < args.gamma <= 1.0:
         raise ValueError("--gamma must be in (0, 1] and --gae-lambda in [0, 1]")
+    if args.action_map_l1 and args.model_agent_id != "action":
+        raise ValueError("--action-map-l1 penalises the action maps of --model-agent-id action; give that too")
     if args.eval_only and not args.resume:
         raise ValueError("--eval-only evaluates a saved run: give it --resume runs/<run_name>")
     if args.capture_video and args.backend != "smax":
@@ -587,8 +592,10 @@ class WorldModel(nn.Module):
             "dyn": kl_dyn.mean(),
             "rep": kl_rep.mean(),
         }
+        if args.action_map_l1:  # --action-map-l1: the sparsity prior on the action maps M_i
+            losses["action_map_l1"] = self.action_maps.abs().sum()
         scales = {"pred_state": 1.0, "pred_obs": 1.0, "pred_reward": 1.0, "pred_cont": 1.0, "pred_avail": 1.0,
-                  "dyn": args.beta_dyn, "rep": args.beta_rep}
+                  "dyn": args.beta_dyn, "rep": args.beta_rep, "action_map_l1": args.action_map_l1}
         assert losses.keys() <= scales.keys()
         return sum(scales[k] * v for k, v in losses.items()), losses
 
@@ -907,6 +914,9 @@ class Learner:
             self.step("model", self.wm_opt, self.wm.parameters(), total)
             values = torch.stack([total, *losses.values()]).tolist()  # read at once: one host synchronisation
             logs.append(dict(zip(["losses/model", *(f"losses/model_{k}" for k in losses)], values)))
+        if logs and self.wm.action_maps is not None:  # how much of each agent's action the model keeps
+            scale = self.wm.action_maps.detach().flatten(1).norm(dim=1) / math.sqrt(self.wm.action_maps.shape[-1])
+            logs[-1] |= {f"model/action_map_agent{i}": v for i, v in enumerate(scale.tolist())}
         return logs
 
     def imagination_batch(self, replay: Replay, rng):

@@ -695,6 +695,29 @@ def test_model_agent_id_action_maps_each_agents_action_by_its_own_trained_matrix
     wm.loss(replay.sample(rng, 4, 6, "cpu"), learner.args)[0].backward()
     assert (wm.action_maps.grad.flatten(1).abs().sum(1) > 0).all()
     assert any(wm.action_maps is p for p in learner.wm_opt.param_groups[0]["params"])
+    logs = learner.train_model(replay, rng)
+    assert {f"model/action_map_agent{i}" for i in range(2)} <= logs[-1].keys()
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_action_map_l1_adds_the_sparsity_prior_to_the_model_loss(module):
+    """--action-map-l1 lambda: the model's loss gains lambda sum |M| (by hand: the identity's 2A ones, then M = 0.5 I),
+    its gradient on M is lambda sign(M) beside the fit's; without --model-agent-id action it is refused."""
+    learner, replay, rng = setup(module, model_agent_id="action", action_map_l1=0.25)
+    wm, args = learner.wm, learner.args
+    A = wm.action_maps.shape[-1]
+    batch = replay.sample(rng, 4, 6, "cpu")
+    torch.manual_seed(5)
+    total, losses = wm.loss(batch, args)
+    assert losses["action_map_l1"].item() == pytest.approx(2 * A)
+    torch.manual_seed(5)
+    plain_total, plain = wm.loss(batch, module.Args(**(TINY | dict(model_agent_id="action"))))
+    assert "action_map_l1" not in plain and (total - plain_total).item() == pytest.approx(0.25 * 2 * A, rel=1e-5)
+    with torch.no_grad():
+        wm.action_maps.mul_(0.5)
+    assert wm.loss(batch, args)[1]["action_map_l1"].item() == pytest.approx(A)
+    with pytest.raises(ValueError, match="--action-map-l1 penalises the action maps"):
+        module.check_args(module.Args(**(TINY | dict(action_map_l1=0.1))))
 
 
 @pytest.mark.parametrize("module", MODULES)
