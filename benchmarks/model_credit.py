@@ -4,6 +4,7 @@ agent's is exactly 0:
 
     python benchmarks/model_credit.py --updates 0 500 1000 2000 [flags of macd_mamujoco.py, e.g. --free-nats 0.1]
     python benchmarks/model_credit.py --run runs/<run_name> --updates 0 1000   # a run's model, on its own replay
+    python benchmarks/model_credit.py --updates 1000 --common-actions 0.25   # random actions that move together
 
 The network sizes and the model's optimiser are the continuous known-answer grid's (results/known_answer/targets.yaml,
 its `extra:` line; flags given here come after it and win), on Targets 4x2+2 unless --agent-conf says otherwise. A
@@ -58,6 +59,10 @@ class Probe:
     the Eq. 9 lines, which describe the run's own networks, are left out)"""
     skip_oldest: int = 0
     """with --run: leave out the replay's oldest steps (the first episodes' actions, correlated across agents)"""
+    common_actions: float = 0.0
+    """without --run: every agent's random action is sqrt(c) u + sqrt(1 - c) u_i (clipped to the box), u one uniform
+    draw per step that all agents share, so that any two agents' actions correlate by about c, as a shared policy's
+    do (the correlation of a lazy agent's with a working agent's is printed)"""
 
 
 class ZeroCritic:
@@ -140,7 +145,7 @@ def measure(wm, actor, batch, active: int, cf_horizon: int, draws: int, seed: in
 
 def main(argv):
     probe_flags = [a for a in argv if a.split("=")[0] in ("--updates", "--data-steps", "--draws", "--run",
-                                                              "--fresh", "--skip-oldest")]
+                                                              "--fresh", "--skip-oldest", "--common-actions")]
     split = max((argv.index(a) for a in probe_flags), default=-1)  # the probe's flags first, then the script's
     while split + 1 < len(argv) and not argv[split + 1].startswith("--"):
         split += 1
@@ -173,8 +178,13 @@ def main(argv):
         data = (f"the replay ({whole.size} steps; trained on all but the oldest {probe.skip_oldest}) and "
                 f"{'a fresh model' if probe.fresh else 'the model'} of {probe.run}")
     else:
-        replay, data = fill_replay(macd, args, env, rng)[0], f"{probe.data_steps} random steps"
+        replay, data = fill_replay(macd, args, env, rng, probe.common_actions)[0], f"{probe.data_steps} random steps"
         whole = replay
+        if probe.common_actions:
+            corr = action_correlation(replay.data["prev_act"][:replay.size], replay.data["first"][:replay.size],
+                                      env.active)
+            data += (f", actions with a common part (c {probe.common_actions}: lazy with working agents' correlation "
+                     f"per fifth {' '.join(f'{c:+.2f}' for c in corr)})")
     batch = whole.sample(np.random.default_rng(args.seed + 1), 64, args.seq_len, "cpu")  # measured on all of it
     if checkpoint and not probe.fresh:  # Eq. 9 as the run computed it, before any update here
         d = learner.imagination_batch(whole, np.random.default_rng(args.seed + 2))

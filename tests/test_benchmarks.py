@@ -144,6 +144,18 @@ def test_model_credit_prints_a_row_per_update_count_and_refuses_bad_input():
     assert bad.returncode != 0 and "ascending --updates" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_model_credit_random_actions_with_a_common_part_correlate_as_asked():
+    """--common-actions c: every agent's random action shares a part u, so a lazy agent's correlates with a working
+    agent's by about c."""
+    script = os.path.join(ROOT, "benchmarks", "model_credit.py")
+    out = subprocess.run([sys.executable, script, "--updates", "0", "--data-steps", "1000", "--draws", "1",
+                          "--common-actions", "0.5", "--hidden-dim", "16", "--deter-dim", "16", "--ff-dim", "32"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    corr = [float(x) for x in out.stdout.split("correlation per fifth ")[1].split(")")[0].split()]
+    assert len(corr) == 5 and all(0.42 < x < 0.56 for x in corr), corr
+
+
 def test_model_credit_puts_back_the_branch_agents_own_latent_only():
     """OwnLatentPutBack: branch i+1's agent i reads branch 0's latent, every other entry its own branch's; a critic
     of agent 0's h alone then gives branch 1 the value of branch 0 and branch 2 its own."""
