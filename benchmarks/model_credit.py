@@ -63,6 +63,9 @@ class Probe:
     """without --run: every agent's random action is sqrt(c) u + sqrt(1 - c) u_i (clipped to the box), u one uniform
     draw per step that all agents share, so that any two agents' actions correlate by about c, as a shared policy's
     do (the correlation of a lazy agent's with a working agent's is printed)"""
+    action_floor: float = 0.0
+    """without --run: every random action entry has a magnitude uniform in [f, 1] (a random sign), so that the data
+    hold no action near Eq. 9's default action 0, as a run's replay (its policies' actions sit near the box's edges)"""
 
 
 class ZeroCritic:
@@ -145,7 +148,8 @@ def measure(wm, actor, batch, active: int, cf_horizon: int, draws: int, seed: in
 
 def main(argv):
     probe_flags = [a for a in argv if a.split("=")[0] in ("--updates", "--data-steps", "--draws", "--run",
-                                                              "--fresh", "--skip-oldest", "--common-actions")]
+                                                              "--fresh", "--skip-oldest", "--common-actions",
+                                                              "--action-floor")]
     split = max((argv.index(a) for a in probe_flags), default=-1)  # the probe's flags first, then the script's
     while split + 1 < len(argv) and not argv[split + 1].startswith("--"):
         split += 1
@@ -178,7 +182,8 @@ def main(argv):
         data = (f"the replay ({whole.size} steps; trained on all but the oldest {probe.skip_oldest}) and "
                 f"{'a fresh model' if probe.fresh else 'the model'} of {probe.run}")
     else:
-        replay, data = fill_replay(macd, args, env, rng, probe.common_actions)[0], f"{probe.data_steps} random steps"
+        replay = fill_replay(macd, args, env, rng, probe.common_actions, probe.action_floor)[0]
+        data = f"{probe.data_steps} random steps" + (f" with |a| >= {probe.action_floor}" if probe.action_floor else "")
         whole = replay
         if probe.common_actions:
             corr = action_correlation(replay.data["prev_act"][:replay.size], replay.data["first"][:replay.size],

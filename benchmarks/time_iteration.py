@@ -20,16 +20,20 @@ import tyro
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def fill_replay(macd, args, env, rng, common: float = 0.0):
+def fill_replay(macd, args, env, rng, common: float = 0.0, floor: float = 0.0):
     """A replay buffer with max(--learning-starts, --seq-len) steps of uniformly random (available) actions; returns
     it and the env steps per second of that collection. common = c > 0 (continuous): each agent's action is
-    sqrt(c) u + sqrt(1 - c) u_i, clipped to the box, with u a draw that all agents share (correlation about c)."""
+    sqrt(c) u + sqrt(1 - c) u_i, clipped to the box, with u a draw that all agents share (correlation about c);
+    floor = f > 0: each entry's magnitude uniform in [f, 1] of the box's half-width instead, its sign at random, so
+    that no action comes near the centre (the zero of Eq. 9's default action)."""
     discrete = hasattr(env, "noop_action")
 
     def random_action(avail):
         if discrete:
             return np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
         u = rng.uniform(env.act_low, env.act_high)
+        if floor:
+            u = np.sign(u) * (floor + (1 - floor) * np.abs(u) / env.act_high) * env.act_high
         if common:
             u = np.clip(common ** 0.5 * rng.uniform(env.act_low[0], env.act_high[0]) + (1 - common) ** 0.5 * u,
                         env.act_low, env.act_high)
