@@ -3,6 +3,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -154,6 +155,22 @@ def test_model_credit_random_actions_with_a_common_part_correlate_as_asked():
     assert out.returncode == 0, out.stderr[-2000:]
     corr = [float(x) for x in out.stdout.split("correlation per fifth ")[1].split(")")[0].split()]
     assert len(corr) == 5 and all(0.42 < x < 0.56 for x in corr), corr
+
+
+def test_random_actions_with_a_floor_never_come_near_the_default_action():
+    """fill_replay's floor f: every entry of every random action has magnitude in [f, 1] (of the box's half-width),
+    both signs alike; without it, uniform actions reach the centre."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import macd_mamujoco
+    from envs.targets import Targets
+    from time_iteration import fill_replay
+
+    env, args = Targets("4x2+2"), macd_mamujoco.Args(learning_starts=400)
+    for floor in (0.5, 0.0):
+        replay = fill_replay(macd_mamujoco, args, env, np.random.default_rng(0), floor=floor)[0]
+        a = replay.data["prev_act"][:replay.size][replay.data["first"][:replay.size] == 0]
+        assert len(a) >= 380 and (np.abs(a).min() >= 0.5) == (floor == 0.5) and np.abs(a).max() <= 1
+        assert abs((a > 0).mean() - 0.5) < 0.05
 
 
 def test_model_credit_puts_back_the_branch_agents_own_latent_only():
