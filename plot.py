@@ -21,7 +21,7 @@ points (results/published_points.csv) beside the curves; --marl-eval writes the 
     python plot.py runs/Targets_4x2+2__* --metric credit/snr_agent --per-agent --group-by credit
     python plot.py results/paper_round2/fig4_credit_chc/runs/* --metric eval/episodic_return --group-by method \
         --published results/published_points.csv
-    python plot.py results/paper_round2/*/runs/* --marl-eval results/paper_round2/marl_eval.json
+    python plot.py results/paper_round2/fig4_credit_chc/runs/* --marl-eval results/paper_round2/marl_eval_fig4.json
 """
 import itertools
 import json
@@ -180,7 +180,7 @@ def load_groups(p: Plot, metric: str):
             raise ValueError(f"{run_dir} is not a readable run directory ({type(e).__name__})") from None
         if len(steps) == 0:
             raise ValueError(f"{run_dir}/metrics.jsonl has no {metric!r}")
-        for key in [flag.replace("-", "_") for flag in p.group_by]:
+        for key in [flag.replace("-", "_") for flag in p.group_by or ["exp-name"]]:
             if key not in args and key != "method":
                 raise ValueError(f"--group-by {key.replace('_', '-')!r} is not a flag of {run_dir}")
         label = run_label(args, p.group_by)

@@ -33,7 +33,7 @@ def fill_replay(macd, args, env, rng, common: float = 0.0, floor: float = 0.0):
             return np.eye(env.act_dim, dtype=np.float32)[[rng.choice(np.flatnonzero(row)) for row in avail]]
         u = rng.uniform(env.act_low, env.act_high)
         if floor:
-            u = np.sign(u) * (floor + (1 - floor) * np.abs(u) / env.act_high) * env.act_high
+            u = np.sign(u) * (floor * env.act_high + (1 - floor) * np.abs(u))
         if common:
             u = np.clip(common ** 0.5 * rng.uniform(env.act_low[0], env.act_high[0]) + (1 - common) ** 0.5 * u,
                         env.act_low, env.act_high)
