@@ -5,6 +5,7 @@ agent's is exactly 0:
     python benchmarks/model_credit.py --updates 0 500 1000 2000 [flags of macd_mamujoco.py, e.g. --free-nats 0.1]
     python benchmarks/model_credit.py --run runs/<run_name> --updates 0 1000   # a run's model, on its own replay
     python benchmarks/model_credit.py --updates 1000 --common-actions 0.25   # random actions that move together
+    python benchmarks/model_credit.py --updates 1000 --episode-actions 0.45  # ... with a part held all episode
 
 The network sizes and the model's optimiser are the continuous known-answer grid's (results/known_answer/targets.yaml,
 its `extra:` line; flags given here come after it and win), on Targets 4x2+2 unless --agent-conf says otherwise. A
@@ -24,11 +25,12 @@ rewards alone (the bootstrap left out), and with each agent's own latent put bac
 (what remains of the bootstrap comes through the other agents' latents): the lazy agents' mean |A| over the
 working agents'; and how the run's own actions confound the agents: the mean correlation of a lazy agent's action
 with a working agent's (same entry, same step) in each fifth of the replay, oldest first (0 for independent
-actions; the model cannot tell apart agents whose actions move together).
+actions; the model cannot tell apart agents whose actions move together), and the share of each agent's action
+variance that lies between episodes (a policy's response to what does not change within an episode).
 """
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -66,6 +68,10 @@ class Probe:
     action_floor: float = 0.0
     """without --run: every random action entry has a magnitude uniform in [f, 1] (a random sign), so that the data
     hold no action near Eq. 9's default action 0, as a run's replay (its policies' actions sit near the box's edges)"""
+    episode_actions: float = 0.0
+    """without --run: every agent's random action is sqrt(e) m_i + sqrt(1 - e) u_i (clipped), m_i a draw of its own
+    held for the whole episode, so that a share of about e of its variance lies between episodes, as a policy's
+    does whose agent sees the same observation all episode (a lazy agent's; the shares are printed)"""
 
 
 class ZeroCritic:
@@ -105,6 +111,20 @@ def action_correlation(act, first, active: int, parts: int = 5) -> list[float]:
         c = np.corrcoef(x.reshape(len(x), -1).T).reshape(*act.shape[1:], *act.shape[1:])  # (N, A, N, A)
         out.append(float(np.nanmean(np.einsum("iaja->ija", c)[active:, :active])))
     return out
+
+
+def episode_share(act, first, active: int) -> tuple[float, float]:
+    """The share of the actions' variance that lies between episodes (the variance of each episode's mean action over
+    the total, mean over entries), for the working agents (the first `active`) and the lazy ones: about 1/length for
+    actions drawn afresh each step, 1 for an action held all episode. act (T, N, A), first (T,) as a replay stores
+    them (row t's prev_act is the action of the episode that row t belongs to; the rows that start one are left out)."""
+    keep = first == 0
+    episode, x = np.cumsum(first).astype(int)[keep], act[keep].reshape(int(keep.sum()), -1)
+    sums = np.zeros((episode.max() + 1, x.shape[1]))
+    np.add.at(sums, episode, x)
+    means = sums / np.maximum(np.bincount(episode), 1)[:, None]
+    share = (((means[episode] - x.mean(0)) ** 2).mean(0) / x.var(0)).reshape(act.shape[1:])  # (N, A)
+    return float(share[:active].mean()), float(share[active:].mean())
 
 
 def true_credit(pos, goal, first, active: int):
@@ -147,9 +167,8 @@ def measure(wm, actor, batch, active: int, cf_horizon: int, draws: int, seed: in
 
 
 def main(argv):
-    probe_flags = [a for a in argv if a.split("=")[0] in ("--updates", "--data-steps", "--draws", "--run",
-                                                              "--fresh", "--skip-oldest", "--common-actions",
-                                                              "--action-floor")]
+    names = {"--" + f.name.replace("_", "-") for f in fields(Probe)}
+    probe_flags = [a for a in argv if a.split("=")[0] in names]
     split = max((argv.index(a) for a in probe_flags), default=-1)  # the probe's flags first, then the script's
     while split + 1 < len(argv) and not argv[split + 1].startswith("--"):
         split += 1
@@ -182,7 +201,7 @@ def main(argv):
         data = (f"the replay ({whole.size} steps; trained on all but the oldest {probe.skip_oldest}) and "
                 f"{'a fresh model' if probe.fresh else 'the model'} of {probe.run}")
     else:
-        replay = fill_replay(macd, args, env, rng, probe.common_actions, probe.action_floor)[0]
+        replay = fill_replay(macd, args, env, rng, probe.common_actions, probe.action_floor, probe.episode_actions)[0]
         data = f"{probe.data_steps} random steps" + (f" with |a| >= {probe.action_floor}" if probe.action_floor else "")
         whole = replay
         if probe.common_actions:
@@ -190,6 +209,10 @@ def main(argv):
                                       env.active)
             data += (f", actions with a common part (c {probe.common_actions}: lazy with working agents' correlation "
                      f"per fifth {' '.join(f'{c:+.2f}' for c in corr)})")
+        if probe.episode_actions:
+            data += (f", actions with a part held per episode (e {probe.episode_actions}: share of their variance "
+                     "between episodes, working agents %.2f, lazy %.2f)" % episode_share(
+                         replay.data["prev_act"][:replay.size], replay.data["first"][:replay.size], env.active))
     batch = whole.sample(np.random.default_rng(args.seed + 1), 64, args.seq_len, "cpu")  # measured on all of it
     if checkpoint and not probe.fresh:  # Eq. 9 as the run computed it, before any update here
         d = learner.imagination_batch(whole, np.random.default_rng(args.seed + 2))
@@ -229,6 +252,9 @@ def main(argv):
                                   env.active)
         print("the replay's actions, lazy with working agents' (mean correlation per fifth, oldest first): "
               + " ".join(f"{c:+.2f}" for c in corr))
+        print("the replay's actions, share of their variance between episodes: working agents %.2f, lazy %.2f"
+              % episode_share(checkpoint["replay"]["prev_act"].numpy(), checkpoint["replay"]["first"].numpy(),
+                              env.active))
 
 
 if __name__ == "__main__":

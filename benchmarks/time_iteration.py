@@ -20,13 +20,20 @@ import tyro
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-def fill_replay(macd, args, env, rng, common: float = 0.0, floor: float = 0.0):
+def fill_replay(macd, args, env, rng, common: float = 0.0, floor: float = 0.0, episode: float = 0.0):
     """A replay buffer with max(--learning-starts, --seq-len) steps of uniformly random (available) actions; returns
     it and the env steps per second of that collection. common = c > 0 (continuous): each agent's action is
     sqrt(c) u + sqrt(1 - c) u_i, clipped to the box, with u a draw that all agents share (correlation about c);
     floor = f > 0: each entry's magnitude uniform in [f, 1] of the box's half-width instead, its sign at random, so
-    that no action comes near the centre (the zero of Eq. 9's default action)."""
+    that no action comes near the centre (the zero of Eq. 9's default action); episode = e > 0: each agent's action
+    is sqrt(e) m_i + sqrt(1 - e) u_i, clipped, with m_i a uniform draw of agent i's own held for a whole episode
+    (about a share e of an action's variance lies between episodes, as a policy's response to an observation that
+    does not change within an episode puts it)."""
     discrete = hasattr(env, "noop_action")
+    held = {}
+
+    def new_episode():  # the episode's m_i (only drawn for episode > 0: other fills keep their random stream)
+        held["m"] = rng.uniform(env.act_low, env.act_high) if episode else None
 
     def random_action(avail):
         if discrete:
@@ -34,6 +41,8 @@ def fill_replay(macd, args, env, rng, common: float = 0.0, floor: float = 0.0):
         u = rng.uniform(env.act_low, env.act_high)
         if floor:
             u = np.sign(u) * (floor * env.act_high + (1 - floor) * np.abs(u))
+        if episode:
+            u = np.clip(episode ** 0.5 * held["m"] + (1 - episode) ** 0.5 * u, env.act_low, env.act_high)
         if common:
             u = np.clip(common ** 0.5 * rng.uniform(env.act_low[0], env.act_high[0]) + (1 - common) ** 0.5 * u,
                         env.act_low, env.act_high)
@@ -43,6 +52,7 @@ def fill_replay(macd, args, env, rng, common: float = 0.0, floor: float = 0.0):
     zero = np.zeros((env.n_agents, env.act_dim), np.float32)
     first_step = dict(prev_act=zero, reward=0.0, cont=1.0, first=1.0)
     obs, state, *avail = env.reset() if discrete else env.reset(seed=args.seed)
+    new_episode()
     replay.add(obs=obs, state=state, **first_step, **({"avail": avail[0]} if discrete else {}))
     t0 = time.perf_counter()
     for _ in range(max(args.learning_starts, args.seq_len)):
@@ -54,6 +64,7 @@ def fill_replay(macd, args, env, rng, common: float = 0.0, floor: float = 0.0):
                    **({"avail": avail[0]} if discrete else {}))
         if terminated or truncated:
             obs, state, *avail = env.reset() if discrete else env.reset()
+            new_episode()
             replay.add(obs=obs, state=state, **first_step, **({"avail": avail[0]} if discrete else {}))
     return replay, replay.size / (time.perf_counter() - t0)
 

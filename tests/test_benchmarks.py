@@ -132,6 +132,34 @@ def test_model_credit_action_correlation_by_hand():
     assert np.allclose(action_correlation(act, first, active=2), 0.0, atol=0.05)
 
 
+def test_model_credit_episode_share_by_hand():
+    """Working agent 0 plays 1, 3 in the first episode and 5 in the second: episode means 2 and 5 about the overall
+    3, so the share between episodes is (2 * 1 + 4) / 3 over the variance 8 / 3, 0.75; lazy agent 1 holds 7, then -1:
+    share 1. The rows that start an episode (first = 1, no action) are left out, though they would change both."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import numpy as np
+    from model_credit import episode_share
+    act = np.array([[100, 100], [1, 7], [3, 7], [-100, 100], [5, -1]], float)[:, :, None]  # (T, N, A = 1)
+    first = np.array([1, 0, 0, 1, 0], float)
+    assert np.allclose(episode_share(act, first, active=1), (0.75, 1.0))
+
+
+def test_random_actions_held_per_episode_put_that_share_of_their_variance_between_episodes():
+    """fill_replay's episode = e: about a share e of every agent's action variance lies between episodes (clipping
+    takes a little off); without it, about the 1/25 of actions drawn afresh in 25-step episodes."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+    import macd_mamujoco
+    from envs.targets import Targets
+    from model_credit import episode_share
+    from time_iteration import fill_replay
+
+    env, args = Targets("4x2+2"), macd_mamujoco.Args(learning_starts=2500)
+    for episode, low, high in ((0.45, 0.36, 0.52), (0.0, 0.0, 0.09)):
+        replay = fill_replay(macd_mamujoco, args, env, np.random.default_rng(0), episode=episode)[0]
+        shares = episode_share(replay.data["prev_act"][:replay.size], replay.data["first"][:replay.size], env.active)
+        assert all(low < s < high for s in shares), (episode, shares)
+
+
 def test_model_credit_prints_a_row_per_update_count_and_refuses_bad_input():
     script = os.path.join(ROOT, "benchmarks", "model_credit.py")
     out = subprocess.run([sys.executable, script, "--updates", "0", "3", "--data-steps", "60", "--draws", "2",
