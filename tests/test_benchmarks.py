@@ -237,7 +237,9 @@ def test_model_credit_reads_a_runs_checkpoint_and_decomposes_its_credit(tmp_path
     assert "the replay (100 steps; trained on all but the oldest 0)" in out.stdout and "| 0 |" in out.stdout
     assert "H_c = 2, in full: lazy / working" in out.stdout and "H_c = 2, rewards alone: lazy / working" in out.stdout
     assert "H_c = 2, each agent's own latent put back before V: lazy / working" in out.stdout
-    assert len(out.stdout.split("mean correlation per fifth, oldest first): ")[1].split()) == 5
+    assert len(out.stdout.split("mean correlation per fifth, oldest first): ")[1].splitlines()[0].split()) == 5
+    shares = out.stdout.split("between episodes: working agents ")[1].splitlines()[0].split(", lazy ")
+    assert all(0 <= float(s) <= 1 for s in shares)
     empty = subprocess.run([sys.executable, script, "--run", str(tmp_path)], capture_output=True, text=True,
                            timeout=120)
     assert empty.returncode != 0 and "Traceback" not in empty.stderr and "args.json" in empty.stderr
