@@ -224,6 +224,10 @@ class Args:
     LayerNorm; the paper puts layer normalisation between layers)"""
     comm_layers: int = 3
     """Transformer layers of the communication block g (authors' code)"""
+    model_dropout: float = 0.0
+    """dropout in the communication block g while the world model trains (its residual branches, attention weights
+    and feed-forward layer); every rollout and real step sees the whole network. 0: none (DreamerV3); the authors'
+    transition uses 0.1"""
     pred_layers: int = 1
     """Transformer layers of the centralized predictors (the paper gives no depth; one, like the authors' critic)"""
     critic_layers: int = 1
@@ -269,6 +273,8 @@ def check_args(args: Args) -> None:
         raise ValueError(f"--seq-len {args.seq_len} exceeds --buffer-size {args.buffer_size}")
     if not 0.0 <= args.gae_lambda <= 1.0 or not 0.0 < args.gamma <= 1.0:
         raise ValueError("--gamma must be in (0, 1] and --gae-lambda in [0, 1]")
+    if not 0.0 <= args.model_dropout < 1.0:
+        raise ValueError(f"--model-dropout must be in [0, 1), got {args.model_dropout}")
     if args.action_map_l1 and args.model_agent_id != "action":
         raise ValueError("--action-map-l1 penalises the action maps of --model-agent-id action; give that too")
     if args.eval_only and not args.resume:
@@ -414,13 +420,14 @@ class LayerNormGRUCell(nn.Module):
 
 
 class AgentTransformer(nn.Module):
-    """Transformer encoder over the N agent tokens (Sec. 3.1): (..., N, inp) -> (..., N, dim). No dropout: the
-    authors' 0.1 would make imagined rollouts differ between train and eval modes, and DreamerV3 uses none."""
+    """Transformer encoder over the N agent tokens (Sec. 3.1): (..., N, inp) -> (..., N, dim). Dropout p only where
+    gradients are recorded (a training update), so that imagined rollouts never depend on it (the authors' 0.1 acts
+    in their imagination too); DreamerV3 uses none, and p = 0 is the default."""
 
     def __init__(self, inp: int, n_agents: int, dim: int, layers: int, heads: int, ff: int,
-                 latent: tuple[int, int, int] | None = None):
+                 latent: tuple[int, int, int] | None = None, dropout: float = 0.0):
         super().__init__()
-        self.latent = latent  # where the tokens hold a latent z (per_agent)
+        self.latent, self.dropout = latent, dropout  # where the tokens hold a latent z (per_agent); p
         self.embed = nn.Sequential(nn.Linear(inp + n_agents, dim), nn.LayerNorm(dim), nn.SiLU())
         layer = nn.TransformerEncoderLayer(dim, heads, ff, dropout=0.0, activation=F.silu, batch_first=True,
                                            norm_first=True)
@@ -429,18 +436,20 @@ class AgentTransformer(nn.Module):
     def forward(self, x):
         """The encoder's pre-norm layers written out (its parameters, its arithmetic): faster for a few tokens than
         the general path of nn.TransformerEncoderLayer, which reshapes for padding masks and nested tensors."""
+        p = self.dropout if torch.is_grad_enabled() else 0.0
+        drop = (lambda v: F.dropout(v, p)) if p else (lambda v: v)  # nn.TransformerEncoderLayer's three places
         e = per_agent(self.embed, x, self.latent)
         for layer in self.encoder.layers:
-            e = e + self.attention(layer.self_attn, layer.norm1(e))
-            e = e + layer.linear2(F.silu(layer.linear1(layer.norm2(e))))
+            e = e + drop(self.attention(layer.self_attn, layer.norm1(e), p))
+            e = e + drop(layer.linear2(drop(F.silu(layer.linear1(layer.norm2(e))))))
         return self.encoder.norm(e)
 
     @staticmethod
-    def attention(mha: nn.MultiheadAttention, x):
-        """Multi-head self-attention over the agent axis: x (..., N, dim) -> (..., N, dim)."""
+    def attention(mha: nn.MultiheadAttention, x, dropout: float = 0.0):
+        """Multi-head self-attention over the agent axis: x (..., N, dim) -> (..., N, dim); dropout on its weights."""
         qkv = F.linear(x, mha.in_proj_weight, mha.in_proj_bias).unflatten(-1, (3, mha.num_heads, -1))
         q, k, v = qkv.transpose(-2, -4).unbind(-3)  # each (..., heads, N, dim / heads)
-        return mha.out_proj(F.scaled_dot_product_attention(q, k, v).transpose(-2, -3).flatten(-2))
+        return mha.out_proj(F.scaled_dot_product_attention(q, k, v, dropout_p=dropout).transpose(-2, -3).flatten(-2))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -459,7 +468,7 @@ class WorldModel(nn.Module):
         self.encoder = mlp(obs_dim + n_agents, H, H, args.mlp_layers)  # per-agent embedding of o_{i,t}
         self.latent = (args.deter_dim, S, C)  # where x = [h, z] holds z (per_agent)
         self.comm = AgentTransformer(S * C + act_dim, n_agents, H, args.comm_layers, args.heads, args.ff_dim,
-                                     (0, S, C))
+                                     (0, S, C), args.model_dropout)
         self.recurrent_id = args.model_agent_id == "recurrent"
         ids = n_agents if self.recurrent_id else 0  # one-hot id inputs of the GRU, prior and posterior
         # --model-agent-id action: agent i's action enters the communication block as M_i a_i

@@ -786,3 +786,35 @@ def test_step_credit_of_the_video_leaves_the_run_as_it_was(module):
     assert torch.equal(torch.get_rng_state(), state) and mean.shape == std.shape == (N,) and (std > 0).all()
     again = learner.step_credit(h, z, a, 3, *extra)
     assert torch.equal(mean, again[0]) and not torch.equal(mean, learner.step_credit(h, z, a, 4, *extra)[0])
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_model_dropout_acts_in_the_communication_block_only_while_the_model_trains(module):
+    """--model-dropout p: the communication block drops units (three places a layer, as nn.TransformerEncoderLayer,
+    and the attention weights) where gradients are recorded; a rollout (inference mode) computes what p = 0 does,
+    and the predictors and the critic never drop."""
+    learner, plain = setup(module, model_dropout=0.5)[0], setup(module)[0]  # the same seed: the same weights
+    wm = learner.wm
+    assert (wm.comm.dropout, wm.trunk.dropout, learner.critic.trunk.dropout, plain.wm.comm.dropout) == (0.5, 0, 0, 0)
+    h, z = torch.randn(5, 2, wm.deter_dim), F.one_hot(torch.randint(0, wm.classes, (5, 2, wm.groups)),
+                                                         wm.classes).flatten(-2).float()
+    a = torch.rand(5, 2, wm.comm.embed[0].in_features - wm.groups * wm.classes - 2)
+    with torch.inference_mode():
+        assert torch.equal(wm.recurrent(h, z, a), plain.wm.recurrent(h, z, a))
+    calls, weights, dropout, sdpa = [], [], F.dropout, F.scaled_dot_product_attention
+
+    def counted(v, p, *rest, **kw):
+        calls.append(p)
+        return dropout(v, p, *rest, **kw)
+
+    def attention(*qkv, dropout_p=0.0):
+        weights.append(dropout_p)
+        return sdpa(*qkv, dropout_p=dropout_p)
+    F.dropout, F.scaled_dot_product_attention = counted, attention
+    try:
+        trained = wm.recurrent(h, z, a), wm.recurrent(h, z, a)
+    finally:
+        F.dropout, F.scaled_dot_product_attention = dropout, sdpa
+    layers = 2 * len(wm.comm.encoder.layers)  # two calls
+    assert calls == [0.5] * 3 * layers and weights == [0.5] * layers
+    assert not torch.allclose(trained[0], trained[1]) and not torch.allclose(trained[0], plain.wm.recurrent(h, z, a))
