@@ -421,8 +421,8 @@ class LayerNormGRUCell(nn.Module):
 
 class AgentTransformer(nn.Module):
     """Transformer encoder over the N agent tokens (Sec. 3.1): (..., N, inp) -> (..., N, dim). Dropout p only where
-    gradients are recorded (a training update), so that imagined rollouts never depend on it (the authors' 0.1 acts
-    in their imagination too); DreamerV3 uses none, and p = 0 is the default."""
+    gradients are recorded (a training update), so that imagined rollouts never depend on it (whether the authors'
+    0.1 acts in their imagination depends on their train/eval mode, unverified); DreamerV3 uses none; default 0."""
 
     def __init__(self, inp: int, n_agents: int, dim: int, layers: int, heads: int, ff: int,
                  latent: tuple[int, int, int] | None = None, dropout: float = 0.0):
