@@ -210,6 +210,10 @@ class Args:
     real_actions: Literal["sampled", "greedy"] = "sampled"
     """the actions taken in the real environment after --learning-starts: samples of the policy (DreamerV3), or its
     mean, so that exploration happens only in imagination (the authors' MaMuJoCo worker, REFERENCE.md section 2)"""
+    real_noise: float = 0.0
+    """std of Gaussian noise added to each real-environment action after --learning-starts, then clipped to the box:
+    exploration in the data the world model learns from, as the first Dreamer's additive noise (0.3 in its paper;
+    MAMBA's controller has the same noise at 0; not in REFERENCE.md). 0: none (DreamerV3, the authors)"""
 
     # --- network sizes (authors' MaMuJoCo config; DreamerV3 latents) ---
     hidden_dim: int = 256
@@ -267,7 +271,8 @@ def check_args(args: Args) -> None:
                 "video_credit_draws"]
     non_negative = ["cf_horizon", "learning_starts", "model_epochs", "imag_epochs", "ppo_epochs", "mlp_layers",
                     "eval_interval", "eval_episodes", "train_every", "shapley_exact_max", "state_error_episodes",
-                    "checkpoint_interval", "adv_eps", "credit_noise_states", "actor_warmup", "action_map_l1"]
+                    "checkpoint_interval", "adv_eps", "credit_noise_states", "actor_warmup", "action_map_l1",
+                    "real_noise"]
     for name in positive:
         if getattr(args, name) <= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
@@ -1545,6 +1550,9 @@ if __name__ == "__main__":
                 h, z, action = policy_step(wm, actor, h, z, obs, prev_act, first, args.real_actions == "greedy")
                 if global_step <= args.learning_starts:
                     action = rng.uniform(env.act_low, env.act_high).astype(np.float32) * env.act_mask
+                elif args.real_noise:  # --real-noise: exploration noise on the real action
+                    action = np.clip(action + args.real_noise * rng.standard_normal(action.shape), env.act_low,
+                                     env.act_high).astype(np.float32) * env.act_mask
                 obs, state, reward, terminated, truncated = env.step(action)
                 ep_return, ep_len, prev_act, first = ep_return + reward, ep_len + 1, action, 0.0
                 done = terminated or truncated

@@ -411,19 +411,21 @@ def run_script(tmp_path, *flags):
 def test_real_actions_greedy_takes_the_policy_mean_in_the_real_environment(tmp_path):
     """--real-actions greedy (the authors' worker): after --learning-starts the real actions are the policy's mean,
     here the box's centre exactly (an untrained actor with --actor-mean-init zero; no learning phase falls in the
-    run); sampled actions (the default) are not."""
+    run); sampled actions (the default) are not. --real-noise 0.5 adds noise of that std to the greedy actions."""
     flags = ["--scenario", "Targets", "--agent-conf", "2x2", "--total-timesteps", "50", "--max-episode-steps", "20",
              "--learning-starts", "20", "--train-every", "1000", "--eval-interval", "0", "--save-model",
              "--actor-mean-init", "zero", "--hidden-dim", "32", "--deter-dim", "32", "--stoch-groups", "4",
              "--stoch-classes", "4", "--heads", "2", "--ff-dim", "64"]
-    for real in ("greedy", "sampled"):
-        out = run_script(tmp_path / real, *flags, "--real-actions", real)
+    for real, noise in (("greedy", "0"), ("sampled", "0"), ("greedy", "0.5")):
+        out = run_script(tmp_path / real / noise, *flags, "--real-actions", real, "--real-noise", noise)
         assert out.returncode == 0, out.stderr[-3000:]
-        (run_dir,) = (tmp_path / real / "runs").iterdir()
+        (run_dir,) = (tmp_path / real / noise / "runs").iterdir()
         replay = torch.load(run_dir / "checkpoint.pt", weights_only=True)["replay"]
         acted = replay["prev_act"][22:42]  # the second episode's actions: global steps 21-40, after the prefill
         assert replay["first"][21] == 1 and (replay["prev_act"][5:21].abs() > 0).all()  # the prefill: uniform
-        assert torch.equal(acted, torch.zeros_like(acted)) == (real == "greedy"), real
+        assert torch.equal(acted, torch.zeros_like(acted)) == (real == "greedy" and noise == "0"), real
+        if noise == "0.5":  # the greedy centre plus N(0, 0.5) (clipped at 2 std)
+            assert 0.38 < acted.std().item() < 0.62 and acted.mean().abs().item() < 0.15
 
 
 @pytest.mark.parametrize("extra,total", [
