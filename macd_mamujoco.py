@@ -212,8 +212,8 @@ class Args:
     mean, so that exploration happens only in imagination (the authors' MaMuJoCo worker, REFERENCE.md section 2)"""
     real_noise: float = 0.0
     """std of Gaussian noise added to each real-environment action after --learning-starts, then clipped to the box:
-    exploration in the data the world model learns from, as the first Dreamer's additive noise (0.3 in its paper;
-    MAMBA's controller has the same noise at 0; not in REFERENCE.md). 0: none (DreamerV3, the authors)"""
+    exploration in the data the world model learns from, as the first Dreamer's additive noise (0.3 in its public
+    code's config; MAMBA's controller has the same noise at 0; not in REFERENCE.md). 0: none (DreamerV3, the authors)"""
 
     # --- network sizes (authors' MaMuJoCo config; DreamerV3 latents) ---
     hidden_dim: int = 256
