@@ -117,6 +117,10 @@ class Args:
     cf_critic: Literal["slow", "online"] = "slow"
     """the critic whose V(x'_{t+H_c}) ends Eq. 9's Q: the slow EMA target critic, as Eq. 8's targets, or the online
     one (paper silent)"""
+    critic_branch_states: bool = False
+    """also train the critic on a second imagined rollout from the same start states in which one agent of each,
+    drawn at random, plays Eq. 9's default action d at the first step, as in a branch of Eq. 9: V then learns the
+    states where Eq. 9 reads it (the actor learns from the first rollout alone; paper silent)"""
     actor_warmup: int = 0
     """learning phases, from the first, in which the world model and the critic learn but the actor does not (and no
     credit is computed): the actor trusts Eq. 9 only after the model and the critic have fit this long (paper
@@ -675,12 +679,16 @@ class Critic(nn.Module):
 #   Eq. 9 from each x_t, branch 0 first action a_t, branch i+1 first action {d, a_-i,t}:
 #   x_t --first--> x'_{t+1} --pi--> ... x'_{t+Hc};  Q = sum_k gamma^k c' r'_{t+k+1} + gamma^Hc c' V(x'_{t+Hc})
 @torch.inference_mode()
-def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int):
+def imagine(wm: WorldModel, actor: Actor, h, z, horizon: int, default=None):
     """Roll the current joint policy H steps from start states h, z (B, N, .). Returns (H+1, B, N, .) states,
-    (H, B, N, .) actions, pre-squash actions and log-probs, and (H, B) predicted rewards r_{t+1} and continuations."""
+    (H, B, N, .) actions, pre-squash actions and log-probs, and (H, B) predicted rewards r_{t+1} and continuations.
+    default = (mask (B, N), d): the masked agents play d at the first step instead (their pre-squash actions and
+    log-probs stay the sampled ones'; --critic-branch-states)."""
     hs, zs, acts, us, logps, rewards, conts = [h], [z], [], [], [], [], []
-    for _ in range(horizon):
+    for k in range(horizon):
         a, u, logp = actor.sample(torch.cat([h, z], -1))
+        if k == 0 and default is not None:
+            a = torch.where(default[0][..., None], torch.as_tensor(default[1], device=a.device), a)
         h, z = wm.img_step(h, z, a)
         r, c = wm.reward_cont(h, z)
         hs.append(h), zs.append(z), acts.append(a), us.append(u), logps.append(logp), rewards.append(r), conts.append(c)
@@ -930,12 +938,20 @@ class Learner:
         with torch.inference_mode(), self.rollout_precision():
             batch = replay.sample(rng, args.imag_batch_size, args.seq_len, self.device)
             h0, z0 = self.wm.observe(batch["obs"], batch["prev_act"], batch["first"])[:2]
-            traj = imagine(self.wm, self.actor, h0.flatten(0, 1), z0.flatten(0, 1), args.imag_horizon)
-            values = self.slow_critic.value(traj["h"][1:], traj["z"][1:])
-            traj["target"] = lambda_return(traj["reward"], args.gamma * traj["cont"], values, args.gae_lambda)
-            traj["weight"] = imagination_weights(batch["cont"].flatten(0, 1), traj["cont"])
+            h0, z0 = h0.flatten(0, 1), z0.flatten(0, 1)
+            rollouts = [imagine(self.wm, self.actor, h0, z0, args.imag_horizon)]
+            if args.critic_branch_states:  # one agent of each start state plays d first, as in a branch of Eq. 9
+                agent = F.one_hot(torch.randint(0, h0.shape[1], h0.shape[:1], device=self.device), h0.shape[1]).bool()
+                rollouts.append(imagine(self.wm, self.actor, h0, z0, args.imag_horizon,
+                                        (agent, self.default_action)))
+            for traj in rollouts:
+                values = self.slow_critic.value(traj["h"][1:], traj["z"][1:])
+                traj["target"] = lambda_return(traj["reward"], args.gamma * traj["cont"], values, args.gae_lambda)
+                traj["weight"] = imagination_weights(batch["cont"].flatten(0, 1), traj["cont"])
         H = args.imag_horizon  # x_H only bootstraps; (H, B, ...) -> (H*B, ...), cloned out of inference mode
-        out = {k: traj[k][:H].flatten(0, 1) for k in ("h", "z", "a", "u", "logp", "target", "weight")}
+        out = {k: rollouts[0][k][:H].flatten(0, 1) for k in ("h", "z", "a", "u", "logp", "target", "weight")}
+        if args.critic_branch_states:  # the critic's states after d, with their targets and weights
+            out |= {f"branch_{k}": rollouts[1][k][:H].flatten(0, 1) for k in ("h", "z", "target", "weight")}
         return {k: (v.float() if v.is_floating_point() else v).clone() for k, v in out.items()}  # fp32 for the updates
 
     def advantages(self, d, stage: str = "credit"):
@@ -1008,7 +1024,9 @@ class Learner:
             self.ent_coef *= args.ent_decay
             logs = {"losses/actor": pg_loss.item(), "losses/entropy": ent.item(),
                     "losses/clipfrac": ((ratio - 1).abs() > args.clip_coef).float().mean().item()}
-        v_loss = (d["weight"][mb] * critic_loss(self.critic, d["h"][mb], d["z"][mb], d["target"][mb])).mean()
+        parts = ["", "branch_"] if "branch_h" in d else [""]  # --critic-branch-states: V also after d
+        h, z, target, weight = (torch.cat([d[p + k][mb] for p in parts]) for k in ("h", "z", "target", "weight"))
+        v_loss = (weight * critic_loss(self.critic, h, z, target)).mean()
         self.step("critic", self.critic_opt, self.critic.parameters(), v_loss)
         with torch.no_grad():  # slow target critic (authors' code: EMA fraction 0.02)
             for p, sp in zip(self.critic.parameters(), self.slow_critic.parameters()):

@@ -818,3 +818,42 @@ def test_model_dropout_acts_in_the_communication_block_only_while_the_model_trai
     layers = 2 * len(wm.comm.encoder.layers)  # two calls
     assert calls == [0.5] * 3 * layers and weights == [0.5] * layers
     assert not torch.allclose(trained[0], trained[1]) and not torch.allclose(trained[0], plain.wm.recurrent(h, z, a))
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_critic_branch_states_train_the_critic_after_one_agent_played_d(module):
+    """--critic-branch-states: a second imagined rollout from the same start states, in which one agent of each plays
+    Eq. 9's d at the first step (every other action as sampled), gives the critic, and only the critic, more states;
+    the first rollout, which the actor learns from, is the plain one."""
+    learner, replay, rng = setup(module, critic_branch_states=True)
+    plain, replay_plain, rng_plain = setup(module)
+    torch.manual_seed(1)
+    d = learner.imagination_batch(replay, rng)
+    torch.manual_seed(1)
+    d_plain = plain.imagination_batch(replay_plain, rng_plain)
+    assert d_plain.keys() == {k for k in d if not k.startswith("branch_")}
+    assert all(torch.equal(d[k], d_plain[k]) for k in d_plain)  # drawn before the branch rollout's numbers
+    assert {"branch_h", "branch_z", "branch_target", "branch_weight"} <= d.keys()
+    assert d["branch_h"].shape == d["h"].shape and not torch.equal(d["branch_h"], d["h"])
+    # imagine's default: the masked agents' first actions are d, the others' what the same numbers sample
+    h, z, avail = d["h"][:6], d["z"][:6], [d["avail"][:6] > 0] if "avail" in d else []  # SMAC: start avail
+    mask = F.one_hot(torch.arange(6) % 2, 2).bool()
+    with torch.inference_mode():
+        torch.manual_seed(2)
+        sampled = module.imagine(learner.wm, learner.actor, h, z, 2, *avail)
+        torch.manual_seed(2)
+        branch = module.imagine(learner.wm, learner.actor, h, z, 2, *avail, default=(mask, learner.default_action))
+    first = branch["a"][0]
+    assert torch.equal(first[mask], torch.zeros_like(first[mask]) + torch.as_tensor(learner.default_action))
+    assert torch.equal(first[~mask], sampled["a"][0][~mask]) and not torch.equal(branch["h"][1], sampled["h"][1])
+    # the critic's loss is the mean over both rollouts' states: a copy of the first changes nothing, other targets do
+    mb, adv = torch.arange(len(d["a"])), torch.zeros_like(d["logp"])
+    copies = {f"branch_{k}": d[k] for k in ("h", "z", "target", "weight")}
+    after = []
+    for extra in ({}, copies, copies | {"branch_target": d["target"] + 5}):
+        critic = copy.deepcopy(learner.critic.state_dict()), copy.deepcopy(learner.critic_opt.state_dict())
+        learner.ppo_update(d_plain | extra, adv, mb)
+        after.append([p.detach().clone() for p in learner.critic.parameters()])
+        learner.critic.load_state_dict(critic[0]), learner.critic_opt.load_state_dict(critic[1])
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(after[0], after[1]))
+    assert not all(torch.allclose(a, b, atol=1e-6) for a, b in zip(after[0], after[2]))
