@@ -435,7 +435,7 @@ class AgentTransformer(nn.Module):
     def __init__(self, inp: int, n_agents: int, dim: int, layers: int, heads: int, ff: int,
                  latent: tuple[int, int, int] | None = None, dropout: float = 0.0):
         super().__init__()
-        self.latent, self.dropout = latent, dropout  # where the tokens hold a latent z (per_agent); p
+        self.latent, self.dropout = latent, dropout  # where the tokens hold a latent z (per_agent); dropout p
         self.embed = nn.Sequential(nn.Linear(inp + n_agents, dim), nn.LayerNorm(dim), nn.SiLU())
         layer = nn.TransformerEncoderLayer(dim, heads, ff, dropout=0.0, activation=F.silu, batch_first=True,
                                            norm_first=True)
