@@ -1,7 +1,9 @@
 # The discrete known-answer task at N = 4, with and without 2 lazy agents, MACD with Eq. 9's horizon H_c = 1 (the authors'
 # public SMAC learner, ../shared/REFERENCE.md section 2) against the paper's H_c = 8: which to use for SMAX 2s3z in
 # docs/results.md's round 3 (the greedy return, and the lazy agents' credit on 4x5+2). Otherwise targets_discrete.yaml.
-# Run: python benchmark.py --grid results/known_answer/cf_horizon_discrete.yaml --results-dir results/known_answer --max-concurrent 2 --cpus-per-run 1
+# Run from a worktree of d9d7844 (round 3's code), beside results/paper_round3/cf_horizon_smax_probe.yaml:
+#   git worktree add ../macd-d9d7844 d9d7844 && cd ../macd-d9d7844
+#   python benchmark.py --grid ../main/results/known_answer/cf_horizon_discrete.yaml --results-dir ../main/results/known_answer --runs-root ../main/runs --max-concurrent 2 --cpus-per-run 1
 name: cf_horizon_discrete
 script: macd_smac
 env_ids: [targets/4x5, targets/4x5+2]
