@@ -16,4 +16,3 @@ env_ids: [2s3z]
 variants: {cf_horizon: [1, 8]}
 seeds: [1]
 extra: --total-timesteps 10000 --train-every 480 --cf-every imag-epoch --imag-batch-size 10 --ppo-minibatch-size 500 --checkpoint-interval 2000 --eval-interval 5000 --eval-episodes 32
-
