@@ -1,7 +1,7 @@
 # Round 3, experiment 3's choice of Eq. 9's horizon on SMAX 2s3z: H_c = 1, the authors' public SMAC learner
 # (../shared/REFERENCE.md section 2, corrected), against the paper's H_c = 8. One seed of MACD at experiment 3's
 # schedule (C-SMAX of docs/results.md with a learning phase every 480 env steps instead of 2000: 103 phases in 50k)
-# for its first 10k env steps: 19 learning phases, evaluations at 5000 and 10000 steps (32 sampled and 32 greedy
+# for its first 10k env steps: 20 learning phases, evaluations at 5000 and 10000 steps (32 sampled and 32 greedy
 # battles). What it reads: each phase's time, the win rates, and the agents' credit signal-to-noise figure
 # (credit/snr_agent*) at each horizon. Beside it, results/known_answer/cf_horizon_discrete.yaml (the discrete
 # known-answer task, 5 seeds). Priced from round 2's C-SMAX costs (results/paper_round2/costs_smax_2s3z_1thread.txt:
