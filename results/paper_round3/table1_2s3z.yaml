@@ -6,8 +6,9 @@
 #   authors learn after every battle, about 1000);
 # - Eq. 9's horizon H_c = 1, the authors' public SMAC learner's (../shared/REFERENCE.md section 2), chosen over the
 #   paper's 8 by results/known_answer/cf_horizon_discrete.yaml (docs/known_answer.md, "Eq. 9's horizon") and
-#   results/paper_round3/cf_horizon_smax_probe.yaml: at 8 the agents' credit is mostly noise (snr about 1 on the
-#   discrete task, 0.05-0.19 on 2s3z after its first two phases, against about 1 at H_c = 1) and a phase costs about 3x as much.
+#   results/paper_round3/cf_horizon_smax_probe.yaml: at 8 the agents' credit is mostly noise (the working agents'
+#   snr 1 on the discrete task against 13 at H_c = 1; 0.05-0.19 on 2s3z after its first two phases against
+#   0.53-2.86) and a phase costs about 3x as much.
 # Evaluation every 5000 steps: 32 battles with sampled actions (Table 1's measure) and 32 greedy ones.
 # Run (and rerun to resume; checkpoints every 1000 steps), from a worktree of d9d7844:
 #   git worktree add ../macd-d9d7844 d9d7844 && cd ../macd-d9d7844
