@@ -2,7 +2,7 @@
 # minimum: 5 are not affordable, docs/results.md "Third round" prices it), with the scripts of commit d9d7844.
 # Round 2's C-SMAX (results/paper_round2/table1_2s3z.yaml: each learning phase the authors' SMAC schedule, Eq. 9 once
 # per imagination epoch, a quarter of the imagined start states) with two changes:
-# - a learning phase every 480 env steps (about 10 battles) instead of 2000: 103 phases in 50k (round 2: 24; the
+# - a learning phase every 480 env steps (about 10 battles) instead of 2000: 104 phases in 50k (round 2: 24; the
 #   authors learn after every battle, about 1000);
 # - Eq. 9's horizon H_c = 1, the authors' public SMAC learner's (../shared/REFERENCE.md section 2), chosen over the
 #   paper's 8 by results/known_answer/cf_horizon_discrete.yaml (docs/known_answer.md, "Eq. 9's horizon") and
