@@ -1247,11 +1247,13 @@ def work_left(args: Args, global_step: int, episode_length: float):
     at episode ends from --learning-starts on (every --train-every steps, or every episode) but not after the
     last one, an evaluation for each multiple of --eval-interval (at the first episode end after it, or at
     the run's end)."""
-    total, start = args.total_timesteps, max(global_step, args.learning_starts - 1)  # multiples in (start, total)
-    if args.train_every:
-        iterations = (total - 1) // args.train_every - start // args.train_every
+    total = args.total_timesteps
+    if args.train_every:  # a training in each window of --train-every steps from the one holding --learning-starts
+        every = args.train_every  # on, never in window 0 (a run counts itself trained at step 0)
+        first = global_step // every + 1 if global_step >= args.learning_starts else args.learning_starts // every
+        iterations = (total - 1) // every - max(first, 1) + 1
     else:
-        iterations = math.ceil((total - start) / episode_length) - 1
+        iterations = math.ceil((total - max(global_step, args.learning_starts - 1)) / episode_length) - 1
     evals = total // args.eval_interval - global_step // args.eval_interval if args.eval_interval else 0
     return total - global_step, max(0, iterations), max(0, evals)
 

@@ -35,6 +35,12 @@ def test_work_left_by_hand(module):
     assert module.work_left(args, 420, 25) == (580, 11, 2)
     # before --learning-starts: the first training is at 100 itself, then every 50 up to 950
     assert module.work_left(args, 50, 25)[1] == 18
+    # --learning-starts inside a window (500 in 480..959): that window trains too, as the SMAX grid's run did 104
+    # times in 50000 steps (at the first episode ends from 500, 960, 1440, ..., 49920)
+    smax = module.Args(total_timesteps=50000, learning_starts=500, train_every=480)
+    assert module.work_left(smax, 0, 64)[1] == 104 and module.work_left(smax, 500, 64)[1] == 103
+    # --learning-starts below --train-every: window 0 never trains, the first training is at 480
+    assert module.work_left(module.Args(total_timesteps=1000, learning_starts=100, train_every=480), 0, 25)[1] == 2
     # training after every episode of 25 steps: at 100, 125, ..., 975 (36 episode ends), none after the one at 1000
     assert module.work_left(module.Args(total_timesteps=1000, learning_starts=100, train_every=0), 50, 25)[1] == 36
     assert module.work_left(args, 1000, 25) == (0, 0, 0)
