@@ -821,6 +821,7 @@ def critic_loss(critic: Critic, h, z, target):
 class Replay:
     def __init__(self, capacity: int, n_agents: int, obs_dim: int, act_dim: int, state_dim: int):
         self.capacity, self.size, self.pos = capacity, 0, 0
+        self.overwritten = {}  # slot -> its step at the last mark(), for each slot written since
         self.data = {
             "obs": np.zeros((capacity, n_agents, obs_dim), np.float32),
             "state": np.zeros((capacity, state_dim), np.float32),
@@ -831,6 +832,8 @@ class Replay:
         }
 
     def add(self, **step):
+        if self.size == self.capacity and self.pos not in self.overwritten:
+            self.overwritten[self.pos] = {k: v[self.pos].copy() for k, v in self.data.items()}
         for k, v in step.items():
             self.data[k][self.pos] = v
         self.pos = (self.pos + 1) % self.capacity
@@ -843,11 +846,25 @@ class Replay:
         idx = (starts[None, :] + np.arange(length)[:, None]) % self.capacity
         return {k: torch.as_tensor(v[idx], device=device) for k, v in self.data.items()}
 
+    def mark(self) -> tuple[int, int]:
+        """The write position and size now, an episode end that a checkpoint may later be taken at: from here on
+        the buffer keeps each step it overwrites, so that state_dict can give it back as it is now."""
+        self.overwritten = {}
+        return self.pos, self.size
+
     def state_dict(self, pos: int, size: int):
-        """The buffer as it was when its write position was `pos` and its size `size`, oldest step first. Sampling
-        counts from the oldest step, so a reloaded buffer samples the same sequences as the original."""
-        idx = ((pos if size == self.capacity else 0) + np.arange(size)) % self.capacity
-        return {k: torch.from_numpy(v[idx]) for k, v in self.data.items()}
+        """The buffer as it was at the last mark(), which returned `pos` and `size`, oldest step first (the steps
+        written since are left out, those they overwrote put back). Sampling counts from the oldest step, so a
+        reloaded buffer samples the same sequences as the original."""
+        start = pos if size == self.capacity else 0
+        idx = (start + np.arange(size)) % self.capacity
+        state = {k: v[idx] for k, v in self.data.items()}
+        for slot, step in self.overwritten.items():
+            i = (slot - start) % self.capacity
+            if i < size:  # else the slot was empty at the mark
+                for k, v in step.items():
+                    state[k][i] = v
+        return {k: torch.from_numpy(v) for k, v in state.items()}
 
     def load_state_dict(self, state):
         size = min(len(state["reward"]), self.capacity)  # the newest steps if this buffer is smaller
@@ -1516,7 +1533,7 @@ if __name__ == "__main__":
         """The run at an episode end, before the next reset: all that is needed to redo what follows exactly (the
         networks do not change within an episode). episode_end_work: taken before that episode end's training and
         evaluation, which a run resumed from it redoes."""
-        return {"rng": rng_states(rng, [env, eval_env]), "replay": (replay.pos, replay.size),
+        return {"rng": rng_states(rng, [env, eval_env]), "replay": replay.mark(),
                 "counters": copy.deepcopy(counters), "episode_end_work": episode_end_work}
 
     def save(at):

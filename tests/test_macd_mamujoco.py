@@ -686,7 +686,7 @@ def test_replay_state_round_trip_after_wrapping():
     rep = Replay(5, 1, 1, 1, 1)
     for t in range(7):  # wraps: holds steps 2..6, write position 2
         rep.add(obs=[[t]], state=[t], prev_act=[[t]], reward=t, cont=1.0, first=0.0)
-    state = rep.state_dict(rep.pos, rep.size)
+    state = rep.state_dict(*rep.mark())
     assert state["reward"].tolist() == [2, 3, 4, 5, 6]  # oldest first
     for capacity in (5, 10):
         other = Replay(capacity, 1, 1, 1, 1)
@@ -694,6 +694,30 @@ def test_replay_state_round_trip_after_wrapping():
         assert other.size == 5 and other.pos == 5 % capacity
         a, b = (r.sample(np.random.default_rng(0), 8, 3, "cpu")["reward"] for r in (rep, other))
         assert torch.equal(a, b)  # the same sequences from the same generator
+
+
+def test_replay_state_at_a_mark_puts_back_the_steps_written_over_since():
+    """A run stopped inside an episode saves the buffer as it was at the episode end before (its boundary, where
+    Replay.mark was taken): the steps written since are left out, and the steps they overwrote once the buffer had
+    wrapped are put back, so that the resumed run redoes that episode on the buffer the uninterrupted run had."""
+    def add(rep, t):
+        rep.add(obs=[[t]], state=[t], prev_act=[[t]], reward=t, cont=1.0, first=0.0)
+    rep = Replay(5, 1, 1, 1, 1)
+    for t in range(7):  # full: steps 2..6 at slots 2, 3, 4, 0, 1
+        add(rep, t)
+    mark = rep.mark()
+    for t in range(7, 10):  # half an episode more: steps 7..9 over steps 2..4
+        add(rep, t)
+    state = rep.state_dict(*mark)
+    assert state["reward"].tolist() == [2, 3, 4, 5, 6] and state["obs"].flatten().tolist() == [2, 3, 4, 5, 6]
+    rep = Replay(5, 1, 1, 1, 1)
+    for t in range(3):  # not full at the mark: steps 0..2
+        add(rep, t)
+    mark = rep.mark()
+    for t in range(3, 10):  # fills slots 3, 4, then over steps 0..2, then over the new steps 3, 4
+        add(rep, t)
+    assert rep.state_dict(*mark)["state"].flatten().tolist() == [0, 1, 2]
+    assert rep.state_dict(*rep.mark())["reward"].tolist() == [5, 6, 7, 8, 9]  # a new mark: the buffer as it is
 
 
 def test_plot_draws_mean_and_t_interval_over_seeds(tmp_path):

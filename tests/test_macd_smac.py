@@ -58,6 +58,7 @@ SHARED = ["symlog", "symexp", "TwoHot", "categorical_kl", "kl_losses", "lambda_r
           "credit_advantage", "coalition_actions", "macd_coalitions", "shapley_coalitions", "coma_actions",
           "ppo_actor_loss", "critic_loss", "state_error", "write_state_error", "timed", "mean_logs",
           "credit_signal_noise", "credit_panel", "overlay_credit", "rng_states", "set_rng_states",
+          "Replay.add", "Replay.sample", "Replay.mark", "Replay.state_dict", "Replay.load_state_dict",
           "save_checkpoint", "load_checkpoint", "saved_args", "code_version", "write_json", "Learner.state_dict",
           "Learner.load_state_dict", "Learner.step", "Learner.rollout_precision", "Learner.train_model",
           "Learner.credit_noise", "Learner.advantages_apart", "Learner.train_policy"]
