@@ -329,17 +329,18 @@ class TwoHot(nn.Module):
         return -(self.encode(y) * torch.log_softmax(logits, -1)).sum(-1)
 
 
-def categorical_kl(p_logits, q_logits):
-    """KL(p || q) of (..., groups, classes) categoricals, summed over the groups."""
-    p = torch.softmax(p_logits, -1)
-    return (p * (torch.log_softmax(p_logits, -1) - torch.log_softmax(q_logits, -1))).sum((-2, -1))
+def categorical_kl(p, log_p, log_q):
+    """KL(p || q) of (..., groups, classes) categoricals from p and both log-probabilities, summed over the groups."""
+    return (p * (log_p - log_q)).sum((-2, -1))
 
 
 def kl_losses(post, prior, free_nats: float, scope: str = "agent"):
     """Eq. 6 with DreamerV3's free bits, L_dyn = max(free, KL[sg(q) || p]), L_rep = max(free, KL[q || sg(p)]), on
     (..., N, groups, classes) logits. The joint latent's KL is the sum of the agents' KLs: scope 'agent' floors each
     agent's KL before the sum, 'joint' floors the sum. Returns (...)."""
-    dyn, rep = categorical_kl(post.detach(), prior), categorical_kl(post, prior.detach())  # (..., N)
+    q, log_q, log_p = torch.softmax(post, -1), torch.log_softmax(post, -1), torch.log_softmax(prior, -1)
+    dyn = categorical_kl(q.detach(), log_q.detach(), log_p)  # (..., N): the two KLs differ only in their gradients
+    rep = categorical_kl(q, log_q, log_p.detach())
     if scope == "joint":
         return dyn.sum(-1).clamp(min=free_nats), rep.sum(-1).clamp(min=free_nats)
     return dyn.clamp(min=free_nats).sum(-1), rep.clamp(min=free_nats).sum(-1)

@@ -67,8 +67,8 @@ def test_kl_and_free_bits_with_stop_gradients():
     p = torch.tensor([[[0.5, 0.5]]]).log()
     q = torch.tensor([[[0.9, 0.1]]]).log()
     by_hand = 0.5 * math.log(0.5 / 0.9) + 0.5 * math.log(0.5 / 0.1)
-    assert categorical_kl(p, q).item() == pytest.approx(by_hand, rel=1e-6)
-    assert categorical_kl(p, p).item() == pytest.approx(0.0, abs=1e-7)
+    assert categorical_kl(p.exp(), p, q).item() == pytest.approx(by_hand, rel=1e-6)
+    assert categorical_kl(p.exp(), p, p).item() == pytest.approx(0.0, abs=1e-7)
     post, prior = p.clone().requires_grad_(), q.clone().requires_grad_()
     dyn, rep = kl_losses(post, prior, free_nats=0.1)
     assert dyn.item() == pytest.approx(by_hand) and rep.item() == pytest.approx(by_hand)
@@ -85,6 +85,20 @@ def test_kl_and_free_bits_with_stop_gradients():
     assert kl_losses(post, prior, free_nats=1.0, scope="joint")[0].item() == pytest.approx(1.0)
     assert kl_losses(post, prior, free_nats=0.3, scope="joint")[1].item() == pytest.approx(by_hand)
     assert kl_losses(post, prior, free_nats=0.3)[1].item() == pytest.approx(by_hand + 0.3)
+    # one softmax and two log-softmaxes serve both KLs: the values and gradients of two KLs computed apart
+    def kl(p_logits, q_logits):
+        return (p_logits.softmax(-1) * (p_logits.log_softmax(-1) - q_logits.log_softmax(-1))).sum((-2, -1))
+
+    def apart(post, prior, free_nats):
+        return kl(post.detach(), prior).sum(-1), kl(post, prior.detach()).sum(-1)
+    logits = torch.randn(2, 3, 2, 4, 5, generator=torch.Generator().manual_seed(0))
+    grads = []
+    for losses in (kl_losses, apart):
+        post, prior = (x.clone().requires_grad_() for x in logits)
+        dyn, rep = losses(post, prior, -1.0)  # no floor
+        (0.5 * dyn.sum() + 0.1 * rep.sum()).backward()
+        grads.append((dyn, rep, post.grad, prior.grad))
+    assert all(torch.allclose(a, b, rtol=1e-6, atol=1e-7) for a, b in zip(*grads))
 
 
 def test_lambda_return_by_hand():
