@@ -4,6 +4,7 @@ import glob
 import json
 import math
 import os
+import platform
 import random
 import re
 import shlex
@@ -1407,10 +1408,12 @@ def saved_args(run_dir: str) -> Args:
                          f"({type(e).__name__})") from None
 
 
-def code_version() -> dict:
+def code_version(device: torch.device) -> dict:
     """What this launch runs: the git commit of the script's checkout and whether its tracked files differ from it
     (outside a checkout, e.g. a Ray worker's copy, what benchmark.py passes in MACD_COMMIT and MACD_DIRTY; None if
-    neither), and torch's thread count (a run retraces itself only at the same count)."""
+    neither), torch's thread count and the hardware: the CPU with the instruction set torch's kernels use, and the
+    GPU where it trains on one (a run retraces itself only at the same thread count on the same kind of CPU or GPU,
+    and its time per iteration is a figure of that hardware)."""
     def git(*cmd):
         try:
             out = subprocess.run(["git", *cmd], cwd=os.path.dirname(os.path.abspath(__file__)), capture_output=True,
@@ -1425,7 +1428,17 @@ def code_version() -> dict:
     else:
         status = git("status", "--porcelain", "--untracked-files=no")
         dirty = None if status is None else status != ""
-    return {"commit": commit, "dirty": dirty, "threads": torch.get_num_threads(),
+    try:  # Linux: the first processor's name, family and model (a virtual machine's name alone may be "AMD EPYC")
+        with open("/proc/cpuinfo") as f:
+            info = dict(line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines() if ":" in line)
+        info = {k.strip(): v.strip() for k, v in info.items()}
+        cpu = info.get("model name", platform.machine()) + "".join(
+            f", {k} {info[k]}" for k in ("cpu family", "model") if k in info)
+    except OSError:
+        cpu = platform.processor() or platform.machine()
+    cpu += f", torch {torch.backends.cpu.get_cpu_capability()}"
+    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
+    return {"commit": commit, "dirty": dirty, "threads": torch.get_num_threads(), "cpu": cpu, "gpu": gpu,
             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 
@@ -1516,7 +1529,7 @@ if __name__ == "__main__":
         with open(os.path.join(run_dir, "args.json")) as f:
             launches = json.load(f).get("launches", [])
     write_json(os.path.join(run_dir, "args.json"),
-               asdict(args) | {"device": str(device), "launches": launches + [code_version()]})
+               asdict(args) | {"device": str(device), "launches": launches + [code_version(device)]})
     if args.track:
         import wandb
 

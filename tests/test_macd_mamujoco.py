@@ -1,4 +1,5 @@
 import glob
+import io
 import json
 import math
 import os
@@ -561,6 +562,7 @@ def assert_launches_recorded(run_dir, launches: int, threads: int | None = None)
     for x in recorded:
         assert (x["commit"], x["dirty"]) == (git("rev-parse", "HEAD"), dirty) and x["threads"] >= 1
         assert threads is None or x["threads"] == threads
+        assert x["cpu"].endswith(f", torch {torch.backends.cpu.get_cpu_capability()}") and x["gpu"] is None
 
 
 def test_code_version_outside_a_checkout_reads_what_benchmark_passes(monkeypatch):
@@ -570,12 +572,24 @@ def test_code_version_outside_a_checkout_reads_what_benchmark_passes(monkeypatch
     monkeypatch.setattr(macd_mamujoco.subprocess, "run", no_git)
     monkeypatch.delenv("MACD_COMMIT", raising=False)
     monkeypatch.delenv("MACD_DIRTY", raising=False)
-    assert {k: v for k, v in macd_mamujoco.code_version().items() if k in ("commit", "dirty")} == \
+    assert {k: v for k, v in macd_mamujoco.code_version(torch.device("cpu")).items() if k in ("commit", "dirty")} == \
         {"commit": None, "dirty": None}
     monkeypatch.setenv("MACD_COMMIT", "f" * 40)
     monkeypatch.setenv("MACD_DIRTY", "1")
-    version = macd_mamujoco.code_version()
+    version = macd_mamujoco.code_version(torch.device("cpu"))
     assert (version["commit"], version["dirty"], version["threads"]) == ("f" * 40, True, torch.get_num_threads())
+
+
+def test_code_version_names_the_cpu_from_proc_cpuinfo(monkeypatch):
+    """The first processor's name, family and model, and torch's instruction set; no GPU on the CPU device."""
+    cpuinfo = ("processor\t: 0\ncpu family\t: 25\nmodel\t\t: 17\nmodel name\t: AMD EPYC\n\n"
+               "processor\t: 1\ncpu family\t: 6\nmodel\t\t: 143\nmodel name\t: other\n")
+    real_open = open
+    monkeypatch.setattr("builtins.open", lambda path, *a, **k: io.StringIO(cpuinfo) if path == "/proc/cpuinfo"
+                        else real_open(path, *a, **k))
+    version = macd_mamujoco.code_version(torch.device("cpu"))
+    assert version["cpu"] == f"AMD EPYC, cpu family 25, model 17, torch {torch.backends.cpu.get_cpu_capability()}"
+    assert version["gpu"] is None
 
 
 def test_sigterm_during_the_end_of_run_evaluation_then_resume_redoes_it(tmp_path):
