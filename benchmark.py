@@ -146,6 +146,24 @@ def run_code(run_dir: str) -> str:
     return "/".join(dict.fromkeys(codes)) or "unrecorded"
 
 
+def run_cost(run_dir: str) -> str:
+    """A row of the cost table: the training hours of the run's logged iterations (the sum of metrics.jsonl's time/*
+    keys, each iteration once: a resumed run's redone iteration replaces the first; env steps, evaluations and an
+    iteration cut off by a stop are not in it), their count, and its launches' threads and hardware ('unrecorded'
+    before the scripts recorded it)."""
+    seconds = {}
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        for row in map(json.loads, f):
+            if any(k.startswith("time/") for k in row):
+                seconds[row["global_step"]] = sum(v for k, v in row.items() if k.startswith("time/"))
+    with open(os.path.join(run_dir, "args.json")) as f:
+        launches = json.load(f).get("launches", [])
+    threads = "/".join(dict.fromkeys(str(x["threads"]) for x in launches)) or "unrecorded"
+    hardware = " / ".join(dict.fromkeys(", ".join(filter(None, (x.get("cpu"), x.get("gpu")))) or "unrecorded"
+                                        for x in launches)) or "unrecorded"
+    return f"| {sum(seconds.values()) / 3600:.2f} | {len(seconds)} | {threads} | {hardware} |"
+
+
 def run_directory(folder: str) -> str | None:
     """The run directory the script made in `folder` (the newest, if an attempt left several)."""
     dirs = [os.path.join(folder, d) for d in os.listdir(folder)] if os.path.isdir(folder) else []
@@ -257,6 +275,10 @@ def report(g: Grid, name: str, runs: list[dict], failed: list[dict]):
                 lines += ["", f"![{env_id}]({os.path.basename(figure)})"]
             except ValueError as e:
                 lines += ["", f"no figure for {env_id}: {e}"]
+    if copies:
+        lines += ["", "## Cost of each run", "", "| run | training hours | iterations | threads | hardware |",
+                  "| --- | --- | --- | --- | --- |"]
+        lines += [f"| {os.path.basename(folder)} {run_cost(copy)}" for folder, copy in copies.items()]
     if failed:
         lines += ["", "## Failed runs", ""]
         for run in failed:

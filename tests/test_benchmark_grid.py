@@ -78,21 +78,27 @@ def test_bad_grid_is_refused_before_ray_starts(tmp_path, flags, message):
 
 def test_report_names_each_groups_code_and_marks_a_grid_that_mixes_commits(tmp_path, capsys):
     """The table's code column comes from the runs' args.json (every launch's commit, '+dirty', 'unrecorded' before
-    the scripts recorded it), and a grid whose runs ran different code says so."""
+    the scripts recorded it), and a grid whose runs ran different code says so; the cost table sums each run's
+    logged iterations once, with its threads and hardware."""
     sys.path.insert(0, ROOT)
     import benchmark
 
-    def launch(commit, dirty=False):
-        return {"commit": commit, "dirty": dirty, "threads": 1, "started": "2026-12-18T00:00:00Z"}
+    def launch(commit, dirty=False, cpu=None):
+        return {"commit": commit, "dirty": dirty, "threads": 1, "started": "2026-12-18T00:00:00Z"} | (
+            {"cpu": cpu, "gpu": None} if cpu else {})
     g = benchmark.Grid(script="macd_mamujoco", results_dir=str(tmp_path / "results"), runs_root=str(tmp_path / "runs"))
-    launches = {1: [launch("a" * 40)], 2: [launch("a" * 40), launch("b" * 40, True)], 3: None}
+    launches = {1: [launch("a" * 40)], 2: [launch("a" * 40, cpu="X"), launch("b" * 40, True, "Y")], 3: None}
     runs = []
     for seed, recorded in launches.items():
         folder = tmp_path / "runs" / "g" / f"HalfCheetah-2x3__default__{seed}"
         run_dir = folder / "run"
         run_dir.mkdir(parents=True)
         (run_dir / "args.json").write_text(json.dumps({"seed": seed} | ({"launches": recorded} if recorded else {})))
-        (run_dir / "metrics.jsonl").write_text(json.dumps({"global_step": 10, "eval/episodic_return": seed}) + "\n")
+        # two iterations of 1800 s and 3600 s, the second logged twice (a resumed run redid it)
+        rows = [{"global_step": 5, "time/model_s": 600, "time/ppo_s": 1200}, {"global_step": 10, "time/model_s": 1},
+                {"global_step": 10, "time/model_s": 3000, "time/ppo_s": 600},
+                {"global_step": 10, "eval/episodic_return": seed}]
+        (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
         (folder / "DONE").write_text("done\n")
         runs.append({"env": "HalfCheetah/2x3", "variant": "default", "seed": seed, "folder": str(folder)})
     assert benchmark.run_code(str(runs[0]["folder"]) + "/run") == "aaaaaaa"
@@ -102,6 +108,9 @@ def test_report_names_each_groups_code_and_marks_a_grid_that_mixes_commits(tmp_p
     assert "| HalfCheetah/2x3 | default | 3 | 2 |" in table
     assert "| aaaaaaa, aaaaaaa/bbbbbbb+dirty, unrecorded |" in table and "**Mixed code**" in table
     assert "ran different code" in capsys.readouterr().err
+    assert "| HalfCheetah-2x3__default__1 | 1.50 | 2 | 1 | unrecorded |" in table  # (1800 + 3600) s
+    assert "| HalfCheetah-2x3__default__2 | 1.50 | 2 | 1 | X / Y |" in table
+    assert "| HalfCheetah-2x3__default__3 | 1.50 | 2 | unrecorded | unrecorded |" in table
     for seed in (2, 3):  # one commit: no mark
         shutil.rmtree(tmp_path / "results" / "g" / "runs" / f"HalfCheetah-2x3__default__{seed}")
     benchmark.report(g, "g", runs[:1], [])
