@@ -94,8 +94,8 @@ def test_report_names_each_groups_code_and_marks_a_grid_that_mixes_commits(tmp_p
         run_dir = folder / "run"
         run_dir.mkdir(parents=True)
         (run_dir / "args.json").write_text(json.dumps({"seed": seed} | ({"launches": recorded} if recorded else {})))
-        # two iterations of 1800 s and 3600 s, the second logged twice (a resumed run redid it)
-        rows = [{"global_step": 5, "time/model_s": 600, "time/ppo_s": 1200}, {"global_step": 10, "time/model_s": 1},
+        # iterations of 1800 s and 3600 s, the second logged twice (a resumed run redid it; its first copy not counted)
+        rows = [{"global_step": 5, "time/model_s": 600, "time/ppo_s": 1200}, {"global_step": 10, "time/model_s": 1800},
                 {"global_step": 10, "time/model_s": 3000, "time/ppo_s": 600},
                 {"global_step": 10, "eval/episodic_return": seed}]
         (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
