@@ -122,33 +122,44 @@ def learning_runs(runs, metric="eval/normalized_return", env=None):
 
 
 def readme_learning_check(readme: str):
-    """README's learning check: the variables in front of its command, the command's words, and the figures its
-    text states per seed ("`--seed 1`: 0.76")."""
+    """README's learning check: the variables in front of its command, the command's words, and the sets of figures
+    its text states per seed ("`--seed 1`: 0.76, `--seed 3`: 0.93"; a seed named again starts the next set, the
+    course another CPU takes under the same variables)."""
     section = readme.split("**Learning check**", 1)[1].split("\n## ", 1)[0]
     prose, block = section.split("```", 2)[:2]
     words = shlex.split(block.replace("\\\n", " "))
     variables = dict(w.split("=", 1) for w in itertools.takewhile(lambda w: re.fullmatch(r"[A-Z_]+=\S*", w), words))
-    figures = {seed: float(value) for seed, value in re.findall(r"`--seed (\d+)`: (-?\d+\.\d+)", prose)}
-    return variables, words[len(variables):], figures
+    figure_sets = []
+    for seed, value in re.findall(r"`--seed (\d+)`: (-?\d+\.\d+)", prose):
+        if not figure_sets or seed in figure_sets[-1]:
+            figure_sets.append({})
+        figure_sets[-1][seed] = float(value)
+    return variables, words[len(variables):], figure_sets
 
 
 def test_readme_learning_check_gives_the_figures_it_states_and_learns(tmp_path):
     """README's learning check exactly as written (2 agents, 3 actions, 1000 env steps, about a minute a seed, the
     seeds side by side), for each seed whose figure README states: the run is deterministic once its variables pin
-    the arithmetic, so its greedy normalised return must be the stated one to the rounding of two decimals; a changed
-    random stream fails here and names the documents to update. And the greedy MACD policy must be well above random
-    (0): with the advantages' sign flipped, or each agent given the other's advantage, it is not
+    the arithmetic, so its greedy normalised returns must be one of the stated sets of figures to the rounding of two
+    decimals (README states the one CPU seen so far whose course the variables do not pin as a second set); a
+    changed random stream matches neither and names the documents to update. And the greedy MACD policy must be well
+    above random (0): with the advantages' sign flipped, or each agent given the other's advantage, it is not
     (docs/known_answer.md)."""
     with open(os.path.join(ROOT, "README.md")) as f:
-        variables, (python, script, *flags), figures = readme_learning_check(f.read())
+        variables, (python, script, *flags), figure_sets = readme_learning_check(f.read())
     assert python == "python" and script == "macd_smac.py" and flags[-2] == "--seed", flags[-2:]
-    assert variables.get("OMP_NUM_THREADS") == "1" and len(figures) >= 2, (variables, figures)
-    runs = [(tmp_path / seed, script, *flags[:-2], "--seed", seed) for seed in figures]  # both cores, one each
-    scores = dict(zip(figures, learning_runs(runs, "eval/greedy_normalized_return", variables)))
-    moved = {f"--seed {seed}": (figures[seed], round(scores[seed], 4)) for seed in figures
-             if abs(scores[seed] - figures[seed]) > 0.005 + 1e-9}
-    assert not moved, (f"README's learning check states / now gives {moved}: update its figures in README.md and "
-                       "the planted-bug table of docs/known_answer.md that compares with them")
+    assert variables.get("OMP_NUM_THREADS") == "1" and figure_sets and len(figure_sets[0]) >= 2, (variables,
+                                                                                                   figure_sets)
+    assert all(figures.keys() == figure_sets[0].keys() for figures in figure_sets), figure_sets
+    seeds = list(figure_sets[0])
+    runs = [(tmp_path / seed, script, *flags[:-2], "--seed", seed) for seed in seeds]  # both cores, one each
+    scores = dict(zip(seeds, learning_runs(runs, "eval/greedy_normalized_return", variables)))
+    now = {seed: round(score, 4) for seed, score in scores.items()}
+    (args,) = (tmp_path / seeds[0]).glob("*/args.json")
+    cpu = json.loads(args.read_text())["launches"][-1]["cpu"]  # as the run recorded it
+    assert any(all(abs(scores[seed] - figures[seed]) <= 0.005 + 1e-9 for seed in seeds) for figures in figure_sets), (
+        f"README's learning check states {figure_sets} and now gives {now} on {cpu}: update its figures in "
+        "README.md and the planted-bug table of docs/known_answer.md that compares with them")
     assert np.mean(list(scores.values())) > 0.5, scores
 
 
