@@ -141,8 +141,8 @@ def test_readme_learning_check_gives_the_figures_it_states_and_learns(tmp_path):
     """README's learning check exactly as written (2 agents, 3 actions, 1000 env steps, about a minute a seed, the
     seeds side by side), for each seed whose figure README states: the run is deterministic once its variables pin
     the arithmetic, so its greedy normalised returns must be one of the stated sets of figures to the rounding of two
-    decimals (README states the one CPU seen so far whose course the variables do not pin as a second set); a
-    changed random stream matches neither and names the documents to update. And the greedy MACD policy must be well
+    decimals (README gives a second set for the one CPU seen so far on which the variables do not pin the course);
+    a changed random stream matches neither and names the documents to update. And the greedy MACD policy must be well
     above random (0): with the advantages' sign flipped, or each agent given the other's advantage, it is not
     (docs/known_answer.md)."""
     with open(os.path.join(ROOT, "README.md")) as f:
