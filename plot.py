@@ -270,9 +270,10 @@ def published_points(path: str, task: str, metric: str) -> list[dict]:
             if r["env_id"] in (task, task.split("/")[-1]) and r["metric"] == metric]
 
 
-def draw_published(ax, points: list[dict], last_step: float):
-    """The published points as black marks, one marker per source, named in the legend; those beyond 2.1 times the
-    runs' last step are printed only (they would squeeze the curves)."""
+def draw_published(ax, points: list[dict], last_step: float) -> bool:
+    """The published points as black marks, one marker per source, named in the legend, which goes beside the axes
+    so that it hides no mark; those beyond 2.1 times the runs' last step are printed only (they would squeeze the
+    curves). True if any mark was drawn (and the legend placed)."""
     markers = dict(zip(dict.fromkeys(r["source"] for r in points), "os^vDP*X"))
     for r in points:
         off = r["steps"] > 2.1 * last_step
@@ -283,6 +284,10 @@ def draw_published(ax, points: list[dict], last_step: float):
         if shown:
             ax.plot([r["steps"] for r in shown], [r["value"] for r in shown], marker, color="black", ms=6, mfc="none",
                     label=f"{source}, published")
+    drawn = any(r["steps"] <= 2.1 * last_step for r in points)
+    if drawn:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1))
+    return drawn
 
 
 MARL_EVAL = {"return": "episodic_return", "win_rate": "win_rate", "normalized_return": "normalized_return",
@@ -352,7 +357,8 @@ def main(p: Plot) -> None:
 
     cols = min(4, len(metrics))  # panels per row
     rows = math.ceil(len(metrics) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(6 + 3.5 * (cols - 1), 4 * rows), sharey=p.per_agent, squeeze=False)
+    width = 6 + 3.5 * (cols - 1) + 2.5 * bool(points)  # room for the legend beside the axes (draw_published)
+    fig, axes = plt.subplots(rows, cols, figsize=(width, 4 * rows), sharey=p.per_agent, squeeze=False)
     for ax in axes.flat[len(metrics):]:
         ax.set_visible(False)
     xlabel = "imagination horizon" if p.metric in STATE_ERROR else "env steps"
@@ -365,8 +371,8 @@ def main(p: Plot) -> None:
             print(line)
         title = (f"agent {i}" + (" (lazy: no effect)" if i in lazy else "")) if p.per_agent else p.title or metric
         ax.set(xlabel=xlabel, ylabel=ylabel if i % cols == 0 else None, title=title)
-    draw_published(axes[0][0], points, max(s[-1] for g in loaded[0][0].values() for s, _ in g))
-    axes[0][0].legend()
+    if not draw_published(axes[0][0], points, max(s[-1] for g in loaded[0][0].values() for s, _ in g)):
+        axes[0][0].legend()
     if p.per_agent and lazy:  # the known answer: a lazy agent's credit is 0; docs/known_answer.md states this ratio
         for label in per_agent[0]:
             ratio = (np.mean([per_agent[i][label] for i in lazy], 0)

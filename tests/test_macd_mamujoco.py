@@ -958,7 +958,8 @@ def test_plot_exports_runs_in_marl_evals_layout(tmp_path):
 
 def test_plot_names_methods_draws_each_run_and_the_published_points(tmp_path):
     """--group-by method: the paper's names; each run a thin line beside its group's mean; --published: the points
-    of the runs' task and metric as marks (one per source, in the legend), those far beyond the runs printed only."""
+    of the runs' task and metric as marks (one per source, in a legend beside the axes, over none of them),
+    those far beyond the runs printed only."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -988,7 +989,10 @@ def test_plot_names_methods_draws_each_run_and_the_published_points(tmp_path):
     plot.draw(ax, p, "m", groups, {}, "env steps")
     assert len(ax.lines) == 3 * (1 + 2)  # each group's mean and its two runs
     assert sorted(line.get_ydata()[-1] for line in ax.lines[1:3]) == [100, 200]  # MACD's seeds 1 and 2 at step 100
-    plot.draw_published(ax, points, last_step=100)
+    assert plot.draw_published(ax, points, last_step=100)
     (marks,) = ax.lines[9:]
     assert marks.get_label() == "MARIE, published" and list(marks.get_xdata()) == [100, 200]
+    fig.canvas.draw()  # the legend lies right of the axes, so it can hide no mark
+    assert ax.get_legend().get_window_extent().x0 > ax.get_window_extent().x1
+    assert not plot.draw_published(ax, points[2:], last_step=100)  # only a far point: nothing drawn
     plt.close(fig)
