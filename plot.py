@@ -279,12 +279,13 @@ def draw_published(ax, points: list[dict], last_step: float) -> bool:
         off = r["steps"] > 2.1 * last_step
         print(f"published: {r['source']} {r['value']:.4g} at {int(r['steps'])} ({r['setting']})"
               + (" (off the axis)" if off else ""))
+    drawn = False
     for source, marker in markers.items():
         shown = [r for r in points if r["source"] == source and r["steps"] <= 2.1 * last_step]
         if shown:
             ax.plot([r["steps"] for r in shown], [r["value"] for r in shown], marker, color="black", ms=6, mfc="none",
                     label=f"{source}, published")
-    drawn = any(r["steps"] <= 2.1 * last_step for r in points)
+            drawn = True
     if drawn:
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1))
     return drawn
