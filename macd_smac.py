@@ -1117,11 +1117,10 @@ def run_episode(env, wm: WorldModel, actor: Actor, device, greedy: bool, max_ste
     prev_act, first, done, won = np.zeros((env.n_agents, env.act_dim), np.float32), 1.0, False, False
     ep = dict(obs=[obs], state=[state], prev_act=[prev_act], reward=[0.0], first=[1.0])
     while not done and len(ep["obs"]) <= (max_steps or math.inf):
-        if video and credit:
-            real_avail = torch.as_tensor(avail, device=device)[None] > 0
         h, z, prev_act = policy_step(wm, actor, h, z, obs, prev_act, first, avail, greedy)
-        if video and credit:
-            credits.append(credit(h, z, torch.as_tensor(prev_act, device=device)[None], len(credits), real_avail))
+        if video and credit:  # avail: the actions available at o_t, where prev_act was chosen
+            credits.append(credit(h, z, torch.as_tensor(prev_act, device=device)[None], len(credits),
+                                  torch.as_tensor(avail, device=device)[None] > 0))
         obs, state, avail, reward, terminated, truncated, won = env.step(prev_act.argmax(-1))
         first, done = 0.0, terminated or truncated
         for k, v in zip(ep, (obs, state, prev_act, reward, first)):
